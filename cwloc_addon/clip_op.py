@@ -84,15 +84,16 @@ def scene_frame(clip_index: int) -> int:
 
 def animate_clip(scene: bpy.types.Scene, root: bpy.types.Object, result: ClipResult,
                  index_key: str) -> bpy.types.Object:  # fmt: skip
-    """One camera under ``root`` keyframed at every posed frame (location, quaternion), the
+    """One camera under ``root`` keyframed at every posed frame (location, quaternion, and
+    the lens when the focal changes during the clip: no single ``result.intrinsics``), the
     clip as its background, the scene's range and fps from the clip; interpolated frames
     listed in a custom property and marked on the timeline. All or nothing."""
     clip = result.clip
-    posed = [f for f in result.frames if f.cam_from_world is not None]
-    if not posed or result.intrinsics is None:
+    posed = [f for f in result.frames if f.cam_from_world is not None and f.intrinsics]
+    if not posed:
         raise CwlocError(f"{clip.path.name}: no frame localized")
-    intr = pinhole_intrinsics(result.intrinsics)
-    settings = pinhole_settings(intr)
+    settings = pinhole_settings(pinhole_intrinsics(result.intrinsics or posed[0].intrinsics))
+    zoom = result.intrinsics is None
     name = clip.path.stem if clip.kind == "movie" else clip.path.parent.name or clip.path.stem
     made: list = []
     try:
@@ -114,11 +115,14 @@ def animate_clip(scene: bpy.types.Scene, root: bpy.types.Object, result: ClipRes
             obj.rotation_quaternion, previous = q, q
             obj.keyframe_insert("location", frame=frame)
             obj.keyframe_insert("rotation_quaternion", frame=frame)
+            if zoom:
+                data.lens = pinhole_settings(pinhole_intrinsics(f.intrinsics)).lens
+                data.keyframe_insert("lens", frame=frame)
         status = {str(scene_frame(f.frame.index)): f.status for f in result.frames}
         obj[CLIP] = str(clip.path)
         obj[FRAME_STATUS] = status
         obj[INTERPOLATED] = [int(k) for k, s in status.items() if s == "interpolated"]
-        obj["cwloc_intrinsics"] = result.intrinsics.to_dict()
+        obj["cwloc_intrinsics"] = (result.intrinsics or posed[0].intrinsics).to_dict()
         obj["cwloc_focal_source"] = result.focal_source
         obj["cwloc_counts"] = result.counts()
         obj["cwloc_index_key"] = index_key

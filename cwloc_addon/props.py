@@ -23,7 +23,8 @@ def _prop(field: ParamInfo):
         return bpy.props.EnumProperty(
             name=field.label, items=items, default=field.default, description=field.description
         )
-    kind = {int: bpy.props.IntProperty, float: bpy.props.FloatProperty}[field.type]
+    kind = {int: bpy.props.IntProperty, float: bpy.props.FloatProperty,
+            bool: bpy.props.BoolProperty}[field.type]  # fmt: skip
     return kind(name=field.label, default=field.default, description=field.description)
 
 

@@ -24,12 +24,18 @@ def add_params(parser: argparse.ArgumentParser, cls: type) -> None:
         options = parser.add_argument_group(f"{group} ({cls.__name__})")
         for info in members:
             used = "" if len(info.methods) > 6 else f"; methods {', '.join(info.methods)}"
+            help_text = f"{info.label}: {info.description} (default {info.default}{used})"
+            flag = "--" + info.name.replace("_", "-")
+            if info.type is bool:  # --zoom / --no-zoom
+                options.add_argument(flag, dest=info.name, action=argparse.BooleanOptionalAction,
+                                     help=help_text)  # fmt: skip
+                continue
             options.add_argument(
-                "--" + info.name.replace("_", "-"),
+                flag,
                 dest=info.name,
                 type=info.type if info.type in (int, float) else str,
                 choices=info.choices,
-                help=f"{info.label}: {info.description} (default {info.default}{used})",
+                help=help_text,
             )
 
 

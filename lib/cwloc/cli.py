@@ -263,7 +263,8 @@ def _cmd_clip(args: argparse.Namespace) -> int:
     c = result.counts()
     log.info("%d frames: %d localized (%d tracked), %d interpolated, %d lost; focal %s (%s)",
              len(result.frames), c["localized"], c["tracked"], c["interpolated"], c["lost"],
-             f"{result.intrinsics.fx:.1f} px" if result.intrinsics else "-",
+             f"{result.intrinsics.fx:.1f} px" if result.intrinsics
+             else "per frame" if result.focal_source else "-",
              result.focal_source or "-")  # fmt: skip
     return 0 if c["localized"] else 1
 

@@ -380,6 +380,11 @@ class ClipParams:
     max_turn: float = param(
         360.0, "Turn at most (°/s)", "Degrees per second the camera turns at most: a tracked "
         "pose turned farther from the predicted one is not confirmed", CLIP)  # fmt: skip
+    zoom: bool = param(
+        False, "Zooming clip", "The focal length changes during the clip: each frame keeps "
+        "its own estimated focal (P4Pf), keyframed as the camera's lens; off: one focal for "
+        "the clip, the median of the frames' (frames whose EXIF focals differ always keep "
+        "their own)", CLIP)  # fmt: skip
     smooth_window: int = param(
         4, "Smoothing window", "Frames on each side of a frame that the robust smoother fits "
         "its pose to (0: no smoothing)", CLIP)  # fmt: skip

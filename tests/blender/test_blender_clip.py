@@ -1,7 +1,8 @@
 """Issue 16 in Blender (bpy module): Localize Clip makes one camera keyframed per frame whose
 animation, evaluated at the scene frames, is the CLI's pose of each frame; its background is
 the clip (an image sequence, or a MovieClip for a movie) and the scene's frame range and
-rate are the clip's."""
+rate are the clip's; one lens for one camera, the lens keyframed when the focal changes;
+headless through ``blender -c cwloc clip`` (the registered command's entry)."""
 
 import json
 from pathlib import Path
@@ -11,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cwloc.model.camera import read_pose_file
-from cwloc_addon.camera import cam_from_world_of
+from cwloc.model.camera import Intrinsics, pose_errors, read_pose_file
+from cwloc_addon.camera import cam_from_world_of, pinhole_intrinsics, pinhole_settings
 from cwloc_addon.clip_op import FRAME_STATUS
 
 REPO = Path(__file__).resolve().parents[2]
@@ -71,6 +72,7 @@ def test_clip_camera_animation_is_the_cli_poses(blank_blend, walk, tmp_path):
     assert status == {str(k): "localized" for k in range(1, FRAMES + 1)}
     doc = json.loads(bpy.context.window_manager.cwloc.last_results)
     assert doc["counts"]["tracked"] == FRAMES - 1
+    assert cam.data.animation_data is None  # one camera given: one lens, not keyframed
 
 
 def test_a_movie_clip_is_the_background(blank_blend, walk, tmp_path):
@@ -86,3 +88,56 @@ def test_a_movie_clip_is_the_background(blank_blend, walk, tmp_path):
     s = blank_blend.scene
     assert (s.frame_start, s.frame_end) == (1, FRAMES)
     assert cam.animation_data is not None and cam.animation_data.action is not None
+
+
+ZOOM = 0.1  # frame k of the zoomed clip: the walk's frame magnified 1 + ZOOM·k about its centre
+# A facade is nearly a plane: its P4Pf focal trades off with the camera's distance. Measured on
+# these 5 frames: focal within 3 % of the truth, centre within 0.33 m, rotation within 0.4°
+# (each frame cold with its focal estimated: 1.4 %, 0.16 m). A 3 % focal error at ~10 m is
+# 0.3 m, so the issue's 0.25 m is for a known focal; here 5 % and 0.5 m, the zoom's steps 10 %.
+FOCAL_REL, CENTRE_M = 0.05, 0.5
+
+
+def test_headless_clip_of_a_zoom_keyframes_the_lens(blank_blend, walk, tmp_path):
+    """``blender -c cwloc clip … --zoom --focal-mode estimate`` on the walk digitally zoomed
+    (frame k magnified by s = 1 + ZOOM·k about the principal point: a pinhole of focal
+    350·s): every frame keeps its own P4Pf focal, the camera's lens is keyframed and, at
+    each scene frame, is that focal; the focal follows the zoom, the poses the truth."""
+    from cwloc_addon import headless
+
+    scene, clip = walk
+    frames = tmp_path / "zoom"
+    frames.mkdir()
+    for k in range(FRAMES):
+        image = cv2.imread(str(clip.root / "frames" / f"frame_{k:04d}.png"))
+        h, w = image.shape[:2]
+        s = 1 + ZOOM * k  # OpenCV's pixel k is COLMAP's k + 0.5: the centre stays put
+        warp = np.array([[s, 0, (1 - s) * (w / 2 - 0.5)], [0, s, (1 - s) * (h / 2 - 0.5)]])
+        cv2.imwrite(str(frames / f"frame_{k:04d}.png"), cv2.warpAffine(image, warp, (w, h)))
+    out, poses, blend = tmp_path / "clip.json", tmp_path / "poses.txt", tmp_path / "clip.blend"
+    rc = headless.command(["clip", str(scene.root), str(frames / "frame_%04d.png"), "--fps",
+                           "12", "--zoom", "--focal-mode", "estimate", "--cache-dir",
+                           str(tmp_path / "cache"), "--out", str(out), "--poses", str(poses),
+                           "--save", str(blend)])  # fmt: skip
+    assert rc == 0 and blend.is_file()
+    doc = json.loads(out.read_text())
+    assert doc["intrinsics"] is None and doc["focal_source"] == "estimated"
+    assert [f["status"] for f in doc["frames"]] == ["localized"] * FRAMES
+    assert doc["counts"]["tracked"] == FRAMES - 1
+    cam = bpy.context.scene.camera
+    assert cam.data.animation_data.action is not None
+    lines = read_pose_file(poses)
+    truth = clip.poses()
+    focals = []
+    for k, f in enumerate(doc["frames"]):
+        intr = Intrinsics.from_dict(f["intrinsics"])
+        focals.append(intr.fx)
+        assert intr.fx == pytest.approx(350.0 * (1 + ZOOM * k), rel=FOCAL_REL), f["name"]
+        bpy.context.scene.frame_set(k + 1)
+        lens = pinhole_settings(pinhole_intrinsics(intr)).lens
+        assert cam.data.lens == pytest.approx(lens, abs=1e-4), f["name"]
+        got = _model_pose(cam, k + 1)
+        assert np.abs(got - lines[f["name"]]).max() < 1e-3, f["name"]
+        dc, dr = pose_errors(lines[f["name"]], truth[k])
+        assert dc < CENTRE_M and dr < 2.0, (f["name"], dc, dr)
+    assert np.all(np.diff(focals) > 0)

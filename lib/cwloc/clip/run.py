@@ -2,7 +2,8 @@
 cold (the method with its place check), the others tracked from the previous pose
 (``track``), and the frames before the first localized one tracked backwards from it; one
 set of intrinsics for the clip (given, EXIF of a sequence's frames, or the median of the
-per-frame P4Pf focals with every frame re-solved at it); then the robust smoother
+per-frame P4Pf focals with every frame re-solved at it), or each frame's own focal when it
+changes (EXIF focals that differ, or ``ClipParams.zoom``); then the robust smoother
 (``smooth``). Each frame's raw result is appended to a results stream as it is done, so an
 interrupted clip resumes where it stopped."""
 
@@ -41,6 +42,7 @@ class FrameResult:
     raw: LocalizationResult
     status: str = "lost"  # localized | interpolated | lost
     cam_from_world: np.ndarray | None = None  # smoothed / interpolated
+    intrinsics: Intrinsics | None = None  # the clip's, or the frame's own when the focal changes
     outlier: bool = False  # its own pose rejected by the smoother
     reprojection_before: float = float("nan")  # mean px on its inliers, own pose
     reprojection_after: float = float("nan")  # the same at the final pose
@@ -64,6 +66,8 @@ class FrameResult:
             out["raw"] = _pose_json(r.cam_from_world)
         if self.cam_from_world is not None:
             out.update(_pose_json(self.cam_from_world))
+        if self.intrinsics is not None:
+            out["intrinsics"] = self.intrinsics.to_dict()
         return out
 
 
@@ -71,7 +75,7 @@ class FrameResult:
 class ClipResult:
     clip: Clip
     frames: list[FrameResult]
-    intrinsics: Intrinsics | None
+    intrinsics: Intrinsics | None  # the clip's one camera; None when the focal changes
     focal_source: str
 
     def counts(self) -> dict[str, int]:
@@ -133,7 +137,7 @@ def localize_clip(
     report(progress, "tracking backwards", 1.0)
     _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel)
     report(progress, "smoothing", 1.0)
-    fixed, source = _clip_intrinsics(frames, intrinsics, params)
+    fixed, source = _clip_intrinsics(frames, intrinsics, params, cp)
     _finish(frames, fixed, cp, params)
     return ClipResult(clip, frames, fixed, source)
 
@@ -238,21 +242,24 @@ def _keep_place(raw: LocalizationResult, last: tuple[float, np.ndarray], now: fl
         raw.reason = "ambiguous; the one candidate the camera can have reached since the last frame"
 
 
-def _clip_intrinsics(frames: list[FrameResult], given: Intrinsics | None, p: LocalizeParams):
-    """(the clip's intrinsics, their source). Estimated per frame: the median focal, and
-    every localized frame re-solved with it fixed (P3P RANSAC on its inliers)."""
+def _clip_intrinsics(frames: list[FrameResult], given: Intrinsics | None, p: LocalizeParams,
+                     cp: ClipParams):  # fmt: skip
+    """(the clip's intrinsics, their source); None when the focal changes during the clip
+    (the frames' EXIF focals differ, or ``cp.zoom`` with estimated focals): each frame then
+    keeps its own. Estimated per frame otherwise: the median focal, and every localized
+    frame re-solved with it fixed (P3P RANSAC on its inliers)."""
     posed = [f for f in frames if f.raw.localized and f.raw.intrinsics is not None]
     if given is not None or not posed:
         return given, "given" if given is not None else ""
     sources = {f.raw.focal_source for f in posed}
     first = posed[0].raw.intrinsics
+    focals = {f.raw.intrinsics.fx for f in posed}
     if sources != {"estimated"}:  # EXIF (or given) focal of the frames
-        return first, sources.pop() if len(sources) == 1 else "exif"
-    focal = float(np.median([f.raw.intrinsics.fx for f in posed]))
-    cam = first.to_pycolmap()
-    values = np.asarray(cam.params, np.float64)
-    values[list(cam.focal_length_idxs())] = focal
-    fixed = Intrinsics(first.model, first.width, first.height, tuple(float(v) for v in values))
+        source = sources.pop() if len(sources) == 1 else "exif"
+        return (first, source) if len(focals) == 1 else (None, source)
+    if cp.zoom:
+        return None, "estimated"
+    fixed = with_focal(first, float(np.median([f.raw.intrinsics.fx for f in posed])))
     for f in posed:
         r = f.raw
         if len(r.inlier_xy) < p.min_inliers:
@@ -267,8 +274,17 @@ def _clip_intrinsics(frames: list[FrameResult], given: Intrinsics | None, p: Loc
             r.inlier_point_ids = r.inlier_point_ids[pose.inlier_mask]
             r.num_inliers = pose.num_inliers
         else:  # its inliers do not hold at the clip's focal: not a pose of this clip
-            r.status, r.reason = "not_localized", f"not re-solved at the clip's focal {focal:.1f}"
+            r.status = "not_localized"
+            r.reason = f"not re-solved at the clip's focal {fixed.fx:.1f}"
     return fixed, "estimated"
+
+
+def with_focal(camera: Intrinsics, focal: float) -> Intrinsics:
+    """``camera`` with its focal length(s) set to ``focal``."""
+    cam = camera.to_pycolmap()
+    values = np.asarray(cam.params, np.float64)
+    values[list(cam.focal_length_idxs())] = focal
+    return Intrinsics(camera.model, camera.width, camera.height, tuple(float(v) for v in values))
 
 
 def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams,
@@ -293,16 +309,19 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
     centre = np.array([projection_center(m) for m in poses])
     path = smooth_path(times, rot, centre, posed, cp.smooth_window)
     idx = np.flatnonzero(posed)
+    own_focal = [k for k in idx if frames[k].raw.intrinsics is not None]
     for k, f in enumerate(frames):
         if path.fitted[k]:
             fit = path.rotation[k]
             f.cam_from_world = np.hstack([fit, (-fit @ path.center[k])[:, None]])
+            f.intrinsics = camera or _focal_at(k, frames, times, own_focal)
         if not posed[k]:
             f.status = "interpolated" if path.fitted[k] else "lost"
             continue
         r = f.raw
         f.outlier = bool(path.outlier[k]) and _unreachable(k, idx, times, poses, cp)
         intr = camera or r.intrinsics
+        f.intrinsics = intr
         own = len(r.inlier_xy) and r.inlier_xyz.shape == (len(r.inlier_xy), 3)
         if own:
             f.reprojection_before = _mean_error(r.cam_from_world, intr, r)
@@ -314,6 +333,17 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
                 f.cam_from_world = r.cam_from_world
         if own and f.cam_from_world is not None:
             f.reprojection_after = _mean_error(f.cam_from_world, intr, r)
+
+
+def _focal_at(k: int, frames: list[FrameResult], times: np.ndarray, own: list[int]):
+    """Frame ``k``'s own intrinsics, or (interpolated frames) the focal interpolated in time
+    between the posed frames' (linear)."""
+    if frames[k].raw.localized and frames[k].raw.intrinsics is not None:
+        return frames[k].raw.intrinsics
+    if not own:
+        return None
+    focal = np.interp(times[k], times[own], [frames[j].raw.intrinsics.fx for j in own])
+    return with_focal(frames[own[0]].raw.intrinsics, float(focal))
 
 
 CHI2_6_99 = 16.81  # the 99 % quantile of χ² with 6 degrees of freedom (a pose's)
