@@ -1,8 +1,10 @@
 """Issue 16: a generated clip (five small frames walking past a facade of the three-places
 scene, with exact ground truth) localized frame by frame: the first cold, the rest tracked
 from the previous pose; the CLI's one pose line per frame and its JSON; a movie file read
-with its timestamps."""
+with its timestamps, and its focal from its QuickTime metadata."""
 
+import json
+import struct
 from pathlib import Path
 
 import cv2
@@ -36,8 +38,6 @@ def test_clip_frames_tracked_from_the_first_and_pose_lines(walk, tmp_path):
     rc = main(["clip", str(scene.root), str(clip.pattern), "--fps", "12", "--intrinsics",
                str(cam), "--poses", str(poses), "--out", str(out)])  # fmt: skip
     assert rc == 0
-    import json
-
     doc = json.loads(out.read_text())
     frames = doc["frames"]
     assert [f["name"] for f in frames] == [f"frame_{i:06d}" for i in range(5)]
@@ -78,3 +78,56 @@ def test_a_movie_is_read_with_its_timestamps(walk, tmp_path):
     assert all(g.shape == (300, 400) and g.dtype == np.uint8 for _, g in read)
     camera = parse_intrinsics_line(clip.intrinsics_line())[1]
     assert (camera.width, camera.height) == (400, 300)
+
+
+def _atom(kind: bytes, payload: bytes) -> bytes:
+    return struct.pack(">I4s", 8 + len(payload), kind) + payload
+
+
+def _add_focal_35mm(movie: Path, text: str) -> None:
+    """Apple's track-level metadata (QuickTime File Format: a ``meta`` atom with an ``mdta``
+    handler, ``keys`` and ``ilst``) holding the 35 mm-equivalent focal as UTF-8 ``text``,
+    added to the movie's first track (its ``moov`` is the file's last atom, so no media
+    offset moves)."""
+    data = bytearray(movie.read_bytes())
+    pos = 0
+    while struct.unpack_from(">4s", data, pos + 4)[0] != b"moov":
+        pos += struct.unpack_from(">I", data, pos)[0]
+    assert pos + struct.unpack_from(">I", data, pos)[0] == len(data)
+    trak = data.index(b"trak", pos) - 4
+    key = b"com.apple.quicktime.camera.focal_length.35mm_equivalent"
+    meta = _atom(b"meta", _atom(b"hdlr", bytes(8) + b"mdta" + bytes(13))
+                 + _atom(b"keys", bytes(4) + struct.pack(">I", 1) + _atom(b"mdta", key))
+                 + _atom(b"ilst", _atom(struct.pack(">I", 1), _atom(
+                     b"data", struct.pack(">I", 1) + bytes(4) + text.encode()))))  # fmt: skip
+    end = trak + struct.unpack_from(">I", data, trak)[0]
+    data[end:end] = meta
+    for at in (pos, trak):  # the enclosing atoms grow by the meta atom
+        struct.pack_into(">I", data, at, struct.unpack_from(">I", data, at)[0] + len(meta))
+    movie.write_bytes(bytes(data))
+
+
+def test_a_movie_focal_from_its_metadata(walk, tmp_path):
+    """An MP4 (OpenCV's writer: no focal in it) given Apple's 35 mm-equivalent focal: 30.29 mm
+    on a 400×300 frame is 30.29 × 500 / 43.27 = 350.0 px, the clip's camera, source metadata."""
+    from cwloc.cli import main
+    from cwloc.clip.read import open_clip
+
+    scene, clip = walk
+    movie = tmp_path / "walk.mp4"
+    writer = cv2.VideoWriter(str(movie), cv2.VideoWriter_fourcc(*"mp4v"), 12.0, (400, 300))
+    for i in range(5):
+        writer.write(cv2.imread(str(clip.root / "frames" / f"frame_{i:04d}.png")))
+    writer.release()
+    assert open_clip(movie).intrinsics is None
+    _add_focal_35mm(movie, "30.29mm")
+    opened = open_clip(movie)
+    assert opened.intrinsics.fx == pytest.approx(350.0, abs=0.1)
+    assert (opened.intrinsics.cx, opened.intrinsics.cy) == (200, 150)
+    assert len(list(opened.frames())) == 5  # OpenCV still decodes every frame
+    out = tmp_path / "clip.json"
+    assert main(["clip", str(scene.root), str(movie), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["focal_source"] == "metadata"
+    assert doc["intrinsics"]["params"][0] == pytest.approx(350.0, abs=0.1)
+    assert [f["status"] for f in doc["frames"]] == ["localized"] * 5

@@ -1,5 +1,6 @@
 """A clip's frames: a movie file OpenCV's ``VideoCapture`` decodes (with the timestamps it
-reports), or an image sequence (a folder of images, or a ``frame_%04d.png`` pattern)."""
+reports, and the focal its container's metadata gives, ``metadata``), or an image sequence
+(a folder of images, or a ``frame_%04d.png`` pattern)."""
 
 from __future__ import annotations
 
@@ -12,8 +13,11 @@ import cv2
 import numpy as np
 
 from cwloc.errors import CwlocError
+from cwloc.model.camera import Intrinsics
 from cwloc.params import ClipParams
 from cwloc.photo.read import read_photo
+
+from .metadata import movie_intrinsics
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 
@@ -48,6 +52,7 @@ class Clip:
     files: list[Path]  # a sequence's images, in order (empty for a movie)
     count: int  # frames in the clip (a movie's count as its container states it)
     params: ClipParams
+    intrinsics: Intrinsics | None = None  # a movie's camera from its metadata, if it has one
 
     @property
     def indices(self) -> range:
@@ -141,7 +146,8 @@ def _open_movie(path: Path, params: ClipParams) -> Clip:
         cap.release()
     if count <= 0 or width <= 0:
         raise CwlocError(f"{path}: the movie has no frames OpenCV can decode")
-    clip = Clip(path, "movie", float(fps), width, height, [], count, params)
+    clip = Clip(path, "movie", float(fps), width, height, [], count, params,
+                movie_intrinsics(path, width, height))  # fmt: skip
     _check_range(clip)
     return clip
 

@@ -1,11 +1,11 @@
 """A whole clip into one camera path: the first frame and every frame after a loss localized
 cold (the method with its place check), the others tracked from the previous pose
 (``track``), and the frames before the first localized one tracked backwards from it; one
-set of intrinsics for the clip (given, EXIF of a sequence's frames, or the median of the
-per-frame P4Pf focals with every frame re-solved at it), or each frame's own focal when it
-changes (EXIF focals that differ, or ``ClipParams.zoom``); then the robust smoother
-(``smooth``). Each frame's raw result is appended to a results stream as it is done, so an
-interrupted clip resumes where it stopped."""
+set of intrinsics for the clip (given, a movie's metadata, EXIF of a sequence's frames, or
+the median of the per-frame P4Pf focals with every frame re-solved at it), or each frame's
+own focal when it changes (EXIF focals that differ, or ``ClipParams.zoom``); then the
+robust smoother (``smooth``). Each frame's raw result is appended to a results stream as it
+is done, so an interrupted clip resumes where it stopped."""
 
 from __future__ import annotations
 
@@ -114,7 +114,10 @@ def localize_clip(
     done = _done(loc, stream)
     total = len(clip.indices)
     frames: list[FrameResult] = []
-    camera = (intrinsics, "given")  # the tracked frames' camera and its focal's source
+    given = "given"
+    if intrinsics is None and clip.intrinsics is not None and params.focal_mode != "estimate":
+        intrinsics, given = clip.intrinsics, "metadata"
+    camera = (intrinsics, given)  # the tracked frames' camera and its focal's source
     last: list[tuple[float, np.ndarray]] = []  # (time, pose) of the last two posed frames
     for i, (frame, gray) in enumerate(clip.frames(skip={int(n[6:]) for n in done})):
         check(cancel)
@@ -137,7 +140,7 @@ def localize_clip(
     report(progress, "tracking backwards", 1.0)
     _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel)
     report(progress, "smoothing", 1.0)
-    fixed, source = _clip_intrinsics(frames, intrinsics, params, cp)
+    fixed, source = (intrinsics, given) if intrinsics else _clip_intrinsics(frames, params, cp)
     _finish(frames, fixed, cp, params)
     return ClipResult(clip, frames, fixed, source)
 
@@ -242,15 +245,14 @@ def _keep_place(raw: LocalizationResult, last: tuple[float, np.ndarray], now: fl
         raw.reason = "ambiguous; the one candidate the camera can have reached since the last frame"
 
 
-def _clip_intrinsics(frames: list[FrameResult], given: Intrinsics | None, p: LocalizeParams,
-                     cp: ClipParams):  # fmt: skip
-    """(the clip's intrinsics, their source); None when the focal changes during the clip
-    (the frames' EXIF focals differ, or ``cp.zoom`` with estimated focals): each frame then
-    keeps its own. Estimated per frame otherwise: the median focal, and every localized
-    frame re-solved with it fixed (P3P RANSAC on its inliers)."""
+def _clip_intrinsics(frames: list[FrameResult], p: LocalizeParams, cp: ClipParams):
+    """(the clip's intrinsics, their source) when none are given; None when the focal
+    changes during the clip (the frames' EXIF focals differ, or ``cp.zoom`` with estimated
+    focals): each frame then keeps its own. Estimated per frame otherwise: the median
+    focal, and every localized frame re-solved with it fixed (P3P RANSAC on its inliers)."""
     posed = [f for f in frames if f.raw.localized and f.raw.intrinsics is not None]
-    if given is not None or not posed:
-        return given, "given" if given is not None else ""
+    if not posed:
+        return None, ""
     sources = {f.raw.focal_source for f in posed}
     first = posed[0].raw.intrinsics
     focals = {f.raw.intrinsics.fx for f in posed}
