@@ -371,6 +371,15 @@ class ClipParams:
     track_radius: float = param(
         30.0, "Tracking radius (px)", "A tracked frame matches the model points the previous "
         "pose predicts within this many pixels of their predicted projection", CLIP)  # fmt: skip
+    track_wide_radius: float = param(
+        90.0, "Tracking radius, second try (px)", "A tracked frame whose matches within the "
+        "tracking radius give too few inliers is matched again within this radius (a turn "
+        "that speeds up or slows down: the constant-velocity prediction misses by more; 0: no "
+        "second try)", CLIP)  # fmt: skip
+    track_scale: float = param(
+        0.7, "Tracking image scale", "Tracked frames' SIFT runs on the frame scaled by this "
+        "factor, not below 480 px (cheaper; cold frames use the localization's SIFT at full "
+        "size)", CLIP)  # fmt: skip
     track_first_octave: int = param(
         0, "Tracking first octave", "SIFT first octave of tracked frames (cold frames use the "
         "localization's SIFT)", CLIP)  # fmt: skip
@@ -396,6 +405,10 @@ class ClipParams:
             raise CwlocError("last_frame must be ≥ first_frame (or -1: the last)")
         if min(self.fps, self.track_radius, self.max_speed, self.max_turn) <= 0:
             raise CwlocError("fps, track_radius, max_speed and max_turn must be > 0")
+        if not 0 < self.track_scale <= 1:
+            raise CwlocError("track_scale must be in (0, 1]")
+        if self.track_wide_radius < 0:
+            raise CwlocError("track_wide_radius must be ≥ 0 (0: no second try)")
         if self.smooth_window < 0:
             raise CwlocError("smooth_window must be ≥ 0 (0: no smoothing)")
 

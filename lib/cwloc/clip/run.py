@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from cwloc.localizer import Localizer
@@ -26,12 +27,13 @@ from cwloc.results import LocalizationResult, ResultStream
 from cwloc.verify.pose import estimate_pose, reprojection_errors
 
 from .read import Clip, Frame
-from .smooth import angle_deg, smooth_path
+from .smooth import angle_deg, exp_so3, smooth_path
 from .track import extrapolate, track_frame
 
 log = logging.getLogger(__name__)
 
 STATUSES = ("localized", "interpolated", "lost")
+TRACK_MIN_SIZE = 480  # px: tracked frames are not scaled below this (long side): fewer features
 
 
 @dataclass
@@ -174,8 +176,16 @@ def _track(loc, photo, frame, prev, before, camera, params, cp) -> LocalizationR
     camera, source = camera
     sift = time.perf_counter()
     device = sift_device(params.sift_device, params.max_features, cp.track_first_octave)
-    feats = loc.extract(photo.gray, params.max_features, cp.track_first_octave,
+    gray = photo.gray
+    size = max(gray.shape)
+    scale = max(cp.track_scale, min(1.0, TRACK_MIN_SIZE / size))
+    if scale < 1:  # the size given, not the factor: OpenCV then derives the factor exactly
+        shape = (round(gray.shape[1] * scale), round(gray.shape[0] * scale))
+        gray = cv2.resize(gray, shape, interpolation=cv2.INTER_AREA)
+    feats = loc.extract(gray, params.max_features, cp.track_first_octave,
                         params.max_image_size, device)  # fmt: skip
+    # back to the frame's pixels (COLMAP's convention: a pixel's centre at + 0.5 scales)
+    feats.xy = feats.xy * [photo.width / gray.shape[1], photo.height / gray.shape[0]]
     sift = time.perf_counter() - sift
     prev_t, prev_pose = prev
     before_t, before_pose = before if before is not None else (prev_t, None)
@@ -206,6 +216,12 @@ def _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> No
         if not nxt.localized:
             continue
         f = frames[k]
+        if f.raw.status == "ambiguous":  # its cold candidates, from the next frame's pose
+            _keep_place(f.raw, (frames[k + 1].frame.time, nxt.cam_from_world), f.frame.time, cp)
+            if f.raw.localized:
+                if stream is not None:
+                    stream.append(f.raw)
+                continue
         after = frames[k + 2] if k + 2 < len(frames) and frames[k + 2].raw.localized else None
         camera = (intrinsics, "given") if intrinsics else (nxt.intrinsics, nxt.focal_source)
         t, cpu = time.perf_counter(), time.process_time()
@@ -228,9 +244,10 @@ def _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> No
 def _keep_place(raw: LocalizationResult, last: tuple[float, np.ndarray], now: float,
                 cp: ClipParams) -> None:  # fmt: skip
     """An ambiguous frame whose candidates include exactly one place the camera can have
-    reached since the last pose: that place (the clip's continuity decides the twin)."""
+    reached since (or, backwards, before) the ``last`` pose: that place (the clip's
+    continuity decides the twin)."""
     prev_t, prev = last
-    dt = max(now - prev_t, 1e-6)
+    dt = max(abs(now - prev_t), 1e-6)
     reachable = [
         r for r in raw.posed_candidates()
         if np.linalg.norm(projection_center(r.cam_from_world) - projection_center(prev))
@@ -242,7 +259,7 @@ def _keep_place(raw: LocalizationResult, last: tuple[float, np.ndarray], now: fl
         raw.intrinsics = chosen.intrinsics or raw.intrinsics
         raw.num_inliers, raw.inlier_xy = chosen.num_inliers, chosen.inlier_xy
         raw.inlier_xyz, raw.inlier_point_ids = chosen.inlier_xyz, chosen.inlier_point_ids
-        raw.reason = "ambiguous; the one candidate the camera can have reached since the last frame"
+        raw.reason = "ambiguous; the one candidate within the clip's speed of the neighbouring pose"
 
 
 def _clip_intrinsics(frames: list[FrameResult], p: LocalizeParams, cp: ClipParams):
@@ -331,8 +348,10 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
             f.status = "interpolated"
         else:
             f.status = "localized"
-            if f.cam_from_world is None or (own and not _consistent(f.cam_from_world, intr, r)):
-                f.cam_from_world = r.cam_from_world
+            at = None
+            if f.cam_from_world is not None and own:
+                at = _at_centre(path.center[k], path.rotation[k], intr, r)
+            f.cam_from_world = r.cam_from_world if at is None else at
         if own and f.cam_from_world is not None:
             f.reprojection_after = _mean_error(f.cam_from_world, intr, r)
 
@@ -348,18 +367,48 @@ def _focal_at(k: int, frames: list[FrameResult], times: np.ndarray, own: list[in
     return with_focal(frames[own[0]].raw.intrinsics, float(focal))
 
 
-CHI2_6_99 = 16.81  # the 99 % quantile of χ² with 6 degrees of freedom (a pose's)
+CHI2_3_99 = 11.34  # the 99 % quantile of χ² with 3 degrees of freedom (a centre's)
 
 
-def _consistent(pose: np.ndarray, intr: Intrinsics, r: LocalizationResult) -> bool:
-    """``pose`` within the 99 % confidence region of the frame's own pose on its inliers."""
-    e0 = reprojection_errors(r.cam_from_world, intr, r.inlier_xy, r.inlier_xyz)
-    e1 = np.minimum(reprojection_errors(pose, intr, r.inlier_xy, r.inlier_xyz), 1e3)
-    n = len(e0)
+def _at_centre(centre: np.ndarray, rotation: np.ndarray, intr: Intrinsics,
+               r: LocalizationResult) -> np.ndarray | None:  # fmt: skip
+    """The frame's pose with its centre at the smoothed ``centre`` and its rotation re-solved
+    there on its inliers (Gauss-Newton from ``rotation``), when that centre is within the
+    99 % confidence region of the frame's own centre: the rise of the inliers' squared
+    reprojection errors over the frame's own pose's at most σ² χ²₃(0.99) (σ² the frame's
+    residual variance; the profile likelihood of the centre). Else None."""
+    xy, xyz = r.inlier_xy, r.inlier_xyz
+    n = len(xy)
     if n <= 6:
-        return True
+        return None
+    e0 = reprojection_errors(r.cam_from_world, intr, xy, xyz)
     var = max(float((e0**2).sum()) / (n - 6), 1e-12)
-    return float((e1**2).sum() - (e0**2).sum()) / var <= CHI2_6_99
+    camera = intr.to_pycolmap()
+    local = xyz - centre
+
+    def residuals(rot: np.ndarray) -> np.ndarray:
+        cam = local @ rot.T
+        if (cam[:, 2] <= 0).any():
+            return np.full(2 * n, 1e3)
+        return (np.asarray(camera.img_from_cam(cam), np.float64) - xy).ravel()
+
+    rot = rotation
+    for _ in range(ROTATION_ITERATIONS):
+        res = residuals(rot)
+        jac = np.stack([(residuals(exp_so3(d) @ rot) - res) / STEP
+                        for d in np.eye(3) * STEP], 1)  # fmt: skip
+        delta = np.linalg.lstsq(jac, -res, rcond=None)[0]
+        rot = exp_so3(delta) @ rot
+        if np.linalg.norm(delta) < 1e-9:
+            break
+    rise = float((residuals(rot) ** 2).sum() - (e0**2).sum())
+    if rise / var > CHI2_3_99:
+        return None
+    return np.hstack([rot, (-rot @ centre)[:, None]])
+
+
+ROTATION_ITERATIONS = 5
+STEP = 1e-6  # radians: the numerical Jacobian's step
 
 
 def _unreachable(k: int, idx: np.ndarray, times, poses, cp: ClipParams) -> bool:

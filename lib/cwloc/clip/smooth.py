@@ -15,6 +15,10 @@ import numpy as np
 DEGREE = 2  # local polynomial degree (Cleveland & Devlin's quadratic loess)
 ROBUSTNESS_ITERATIONS = 2  # Cleveland's t = 2
 OUTLIER = 6.0  # bisquare weights vanish beyond 6 × the median residual (Cleveland, Sec. 2)
+# a frame's fit uses the posed frames turned less than this from its tangent space's frame:
+# their rotation vectors stay clear of π, where the logarithm wraps (a fast turn's window;
+# chosen among 90, 120 and 150 on the clips of seeds 0-2)
+MAX_TANGENT_DEG = 150.0
 
 
 def exp_so3(r: np.ndarray) -> np.ndarray:
@@ -76,7 +80,7 @@ def smooth_path(
         return Smoothed(out_r, out_c, fitted, outlier)
     inside = (times >= times[idx[0]]) & (times <= times[idx[-1]])
     r = max(2 * window + 1, 2)
-    robust = np.ones(len(idx))
+    robust = np.ones((2, len(idx)))  # the centres' and the rotations' robustness weights
     for iteration in range(ROBUSTNESS_ITERATIONS + 1 if window else 1):
         last = iteration == ROBUSTNESS_ITERATIONS or not window
         targets = np.flatnonzero(inside) if last else idx
@@ -85,10 +89,9 @@ def smooth_path(
             out_r[targets], out_c[targets] = fit_r, fit_c
             fitted[targets] = True
             break
-        e_c = np.linalg.norm(fit_c - center[idx], axis=1)
-        e_r = np.radians(angle_deg(fit_r, rotation[idx]))
-        robust = _bisquare(e_c) * _bisquare(e_r)
-    outlier[idx[robust == 0]] = True
+        robust[0] = _bisquare(np.linalg.norm(fit_c - center[idx], axis=1))
+        robust[1] = _bisquare(np.radians(angle_deg(fit_r, rotation[idx])))
+    outlier[idx[robust[0] == 0]] = True
     return Smoothed(out_r, out_c, fitted, outlier)
 
 
@@ -101,28 +104,33 @@ def _bisquare(e: np.ndarray) -> np.ndarray:
 
 
 def _fit(times, rotation, center, idx, robust, targets, r):
-    """The weighted local fit at the times of ``targets`` from the posed frames ``idx``."""
+    """The weighted local fit at the times of ``targets`` from the posed frames ``idx``
+    (centres and rotations each with their own robustness weights, ``robust`` (2, n))."""
     t = times[idx]
     fit_r, fit_c = np.zeros((len(targets), 3, 3)), np.zeros((len(targets), 3))
-    use = robust > 0
+    use = robust.max(0) > 0
     for k, i in enumerate(targets):
         dist = np.abs(t - times[i])
-        order = np.argsort(np.where(use, dist, np.inf), kind="stable")[: min(r, int(use.sum()))]
-        if len(order) == 0:
-            order = np.argsort(dist)[:1]
+        nearest = int(np.argmin(np.where(use, dist, np.inf))) if use.any() else int(np.argmin(dist))
+        base = idx[nearest]  # the nearest posed frame: the tangent space
+        ok = use & (angle_deg(rotation[idx], rotation[base]) < MAX_TANGENT_DEG)
+        ok[nearest] = True
+        order = np.argsort(np.where(ok, dist, np.inf), kind="stable")[: min(r, int(ok.sum()))]
         d = dist[order]
         h = max(d.max() * 1.0001, 1e-9)
-        w = (1 - (d / h) ** 3) ** 3 * robust[order]
-        base = idx[order[np.argmin(d)]]  # the nearest posed frame: the tangent space
+        tricube = (1 - (d / h) ** 3) ** 3
         x = t[order] - times[i]
-        degree = min(DEGREE, len(order) - 1, int((w > 0).sum()) - 1)
-        if degree < 1 or w.sum() <= 0:
-            fit_r[k], fit_c[k] = rotation[base], center[base]
-            continue
-        design = np.vander(x, degree + 1, increasing=True) * np.sqrt(w)[:, None]
         local = log_so3(rotation[idx[order]] @ rotation[base].T)
-        ys = np.hstack([center[idx[order]], local]) * np.sqrt(w)[:, None]
-        coef = np.linalg.lstsq(design, ys, rcond=None)[0][0]  # the fit at x = 0
-        fit_c[k] = coef[:3]
-        fit_r[k] = exp_so3(coef[3:]) @ rotation[base]
+        fit_c[k] = _local_fit(x, center[idx[order]], tricube * robust[0, order], center[base])
+        fit_r[k] = exp_so3(_local_fit(x, local, tricube * robust[1, order], 0)) @ rotation[base]
     return fit_r, fit_c
+
+
+def _local_fit(x: np.ndarray, y: np.ndarray, w: np.ndarray, fallback) -> np.ndarray:
+    """The weighted local polynomial (degree ≤ ``DEGREE``) of ``y`` over ``x`` at x = 0;
+    ``fallback`` without two weighted points."""
+    degree = min(DEGREE, len(x) - 1, int((w > 0).sum()) - 1)
+    if degree < 1 or w.sum() <= 0:
+        return np.broadcast_to(fallback, y.shape[1:]).astype(np.float64)
+    design = np.vander(x, degree + 1, increasing=True) * np.sqrt(w)[:, None]
+    return np.linalg.lstsq(design, y * np.sqrt(w)[:, None], rcond=None)[0][0]

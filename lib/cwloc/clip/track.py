@@ -1,6 +1,7 @@
 """A frame localized from the previous one's pose: the points that pose (moved on at the
 clip's last velocity) predicts visible are matched to the frame's features near their
-predicted projections (``verify.guided``), the pose is fitted to those matches
+predicted projections (``verify.guided``; again in a wider radius when too few hold: a turn
+that speeds up or slows down), the pose is fitted to those matches
 (``verify.pose``) and confirmed three ways, else the frame is localized cold:
 
 - *inliers*: at least ``min_inliers``;
@@ -52,7 +53,8 @@ def track_frame(
     """The frame's pose from the ``prior`` (the predicted pose; ``previous``: the last
     frame's, ``dt`` seconds before), or ``not_localized`` with the reason it is not
     confirmed (module docstring). The pose is fitted to the guided matches (within
-    ``track_radius`` of the prior's projections) of a random half of the predicted points;
+    ``track_radius`` of the prior's projections, then ``track_wide_radius`` if they give
+    too few inliers) of a random half of the predicted points;
     the place check is made at that pose on the other half (``verify_radius``), points
     the fit never saw; the pose is then refined on both halves' matches."""
     result = LocalizationResult(name, "not_localized", method="track", params=p.to_dict())
@@ -66,23 +68,20 @@ def track_frame(
         return _timed(result, t)
     held_out = np.random.default_rng(p.seed).random(len(pred.points)) < 0.5
     measure_chance(index, pred, desc, everything, p)
-    found = guided_matches(index, pred, feats.xy, desc, everything,
-                           replace(p, verify_radius=cp.track_radius))  # fmt: skip
-    fit = found.found & ~held_out
-    xy, xyz = feats.xy[found.feature[fit]], index.model.xyz[pred.points[fit]]
-    pose = estimate_pose(xy, xyz, camera, estimate_focal, p)
-    result.counts["guided_matches"] = int(fit.sum())
-    if pose is None or pose.num_inliers < p.min_inliers:
-        got = 0 if pose is None else pose.num_inliers
-        result.reason = f"{got} inliers of {len(xy)} guided matches (need {p.min_inliers})"
+    wide = [cp.track_wide_radius] if cp.track_wide_radius > cp.track_radius else []
+    for radius in [cp.track_radius, *wide]:
+        found = guided_matches(index, pred, feats.xy, desc, everything,
+                               replace(p, verify_radius=radius))  # fmt: skip
+        fit = found.found & ~held_out
+        xy, xyz = feats.xy[found.feature[fit]], index.model.xyz[pred.points[fit]]
+        pose = estimate_pose(xy, xyz, camera, estimate_focal, p)
+        result.counts.update(guided_matches=int(fit.sum()), radius=radius)
+        result.reason = _unconfirmed(pose, len(xy), previous, dt, p, cp)
+        if not result.reason:
+            break
+    if result.reason:
         return _timed(result, t)
     cfw = pose.cam_from_world
-    moved = float(np.linalg.norm(projection_center(cfw) - projection_center(previous)))
-    turned = float(angle_deg(cfw[:, :3], previous[:, :3]))
-    if moved > cp.max_speed * dt or turned > cp.max_turn * dt:
-        result.reason = (f"moved {moved:.3g} and turned {turned:.1f}° in {dt:.3g} s (at most "
-                         f"{cp.max_speed:g}/s and {cp.max_turn:g}°/s)")  # fmt: skip
-        return _timed(result, t)
     check = predict(index, cfw, pose.intrinsics, p)
     keep = ~np.isin(check.points, pred.points[~held_out])
     check.points, check.views, check.uv = check.points[keep], check.views[keep], check.uv[keep]
@@ -100,7 +99,8 @@ def track_frame(
     xy, xyz = feats.xy[feature], index.model.xyz[point]
     pose = refine_pose(PoseEstimate(cfw, pose.intrinsics, np.ones(len(xy), bool),
                                     pose.focal_estimated), xy, xyz, p)  # fmt: skip
-    cfw, inl = pose.cam_from_world, pose.inlier_mask
+    cfw = pose.cam_from_world  # its inliers: within max_error (also when not refined)
+    inl = reprojection_errors(cfw, pose.intrinsics, xy, xyz) < p.max_error
     problem = implausible_pose(index, cfw, point[inl], xy[inl], p.min_inliers)
     if problem:
         result.reason = problem
@@ -113,6 +113,21 @@ def track_frame(
     err = reprojection_errors(cfw, pose.intrinsics, xy[inl], xyz[inl])
     result.mean_reprojection_error = float(err.mean())
     return _timed(result, t)
+
+
+def _unconfirmed(pose: PoseEstimate | None, matches: int, previous: np.ndarray, dt: float,
+                 p: LocalizeParams, cp: ClipParams) -> str:  # fmt: skip
+    """Why the fitted pose is not confirmed by its inliers and the speed bound, or ""."""
+    if pose is None or pose.num_inliers < p.min_inliers:
+        got = 0 if pose is None else pose.num_inliers
+        return f"{got} inliers of {matches} guided matches (need {p.min_inliers})"
+    cfw = pose.cam_from_world
+    moved = float(np.linalg.norm(projection_center(cfw) - projection_center(previous)))
+    turned = float(angle_deg(cfw[:, :3], previous[:, :3]))
+    if moved > cp.max_speed * dt or turned > cp.max_turn * dt:
+        return (f"moved {moved:.3g} and turned {turned:.1f}° in {dt:.3g} s (at most "
+                f"{cp.max_speed:g}/s and {cp.max_turn:g}°/s)")  # fmt: skip
+    return ""
 
 
 def _timed(result: LocalizationResult, start: float) -> LocalizationResult:
