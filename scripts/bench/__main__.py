@@ -34,7 +34,7 @@ from cwloc_scenes.synth import Scene
 
 from .blender import section_blender
 from .build import BuildCost, run_child
-from .clip import section_clip, section_clip_fox
+from .clip import section_clip, section_clip_fox, section_clip_heldout
 from .cluster import section_cluster
 from .data import (
     BENCH_CACHE,
@@ -962,6 +962,7 @@ SECTIONS = [  # the central results first (the 1M-view scene as soon as it is ge
     ("realistic_heldout", section_realistic_heldout),
     ("lookalike", section_lookalike),
     ("clip", section_clip),
+    ("clip_heldout", section_clip_heldout),
     ("clip_fox", section_clip_fox),
     ("p2f", section_p2f),
     ("vfgf", section_vfgf),

@@ -29,7 +29,8 @@ from .tables import fmt, table
 
 log = logging.getLogger(__name__)
 
-SEEDS = (0, 1, 2)
+SEEDS = (0, 1, 2)  # the constants of cwloc.clip were chosen on these
+HELD_OUT_SEEDS = (3,)
 FRAMES = {"walk": 72, "pan": 36, "turn": 36}
 GOOD_M, GOOD_DEG = 0.25, 2.0  # the issue's per-frame target
 TWIN_M = 2.0  # a frame farther off than this and nearer another place of its design: a twin
@@ -206,9 +207,16 @@ def targets(rows: list[ClipRow]) -> list[tuple[str, str, bool]]:
     ]  # fmt: skip
 
 
-def section_clip(b) -> None:
+def section_clip_heldout(b) -> None:
+    """Benchmark section ``clip_heldout``: the same on a seed no constant was chosen on (not
+    with --quick)."""
+    if not b.cfg.quick:
+        section_clip(b, HELD_OUT_SEEDS, "clip_heldout")
+
+
+def section_clip(b, seeds: tuple[int, ...] = SEEDS, key: str = "clip") -> None:
     """Benchmark section ``clip`` (issue 16)."""
-    specs = [THREE_PLACES] if b.cfg.quick else [replace(BENCH_STREET, seed=s) for s in SEEDS]
+    specs = [THREE_PLACES] if b.cfg.quick else [replace(BENCH_STREET, seed=s) for s in seeds]
     rows: list[ClipRow] = []
     for spec in specs:
         scene = street_scene(spec, SCENES)
@@ -235,8 +243,10 @@ def section_clip(b) -> None:
             "",
             clip_table(rows),
         ]
-        b.report.add("Clips: footage into one animated camera (issue 16)", "\n".join(md),
-                     "clip", {"rows": rows, "targets": goals})  # fmt: skip
+        title = "Clips: footage into one animated camera (issue 16)"
+        if key != "clip":
+            title += ", held-out seeds"
+        b.report.add(title, "\n".join(md), key, {"rows": rows, "targets": goals})
 
 
 # ----------------------------------------------------------------------------- real footage
