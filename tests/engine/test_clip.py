@@ -57,16 +57,21 @@ def test_clip_frames_tracked_from_the_first_and_pose_lines(walk, tmp_path):
     assert abs(frames[4]["time"] - 4 / 12) < 1e-9
 
 
+def _movie(clip, path: Path, fourcc: str) -> Path:
+    """The clip's five frames as a 12 fps movie (OpenCV's writer, codec ``fourcc``)."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 12.0, (400, 300))
+    for i in range(5):
+        writer.write(cv2.imread(str(clip.root / "frames" / f"frame_{i:04d}.png")))
+    writer.release()
+    return path
+
+
 def test_a_movie_is_read_with_its_timestamps(walk, tmp_path):
     from cwloc.clip.read import open_clip
     from cwloc.params import ClipParams
 
     _, clip = walk
-    movie = tmp_path / "walk.avi"
-    writer = cv2.VideoWriter(str(movie), cv2.VideoWriter_fourcc(*"MJPG"), 12.0, (400, 300))
-    for i in range(5):
-        writer.write(cv2.imread(str(clip.root / "frames" / f"frame_{i:04d}.png")))
-    writer.release()
+    movie = _movie(clip, tmp_path / "walk.avi", "MJPG")
     opened = open_clip(movie, ClipParams(frame_step=2))
     assert (opened.kind, opened.count, opened.width, opened.height) == ("movie", 5, 400, 300)
     assert opened.fps == pytest.approx(12.0)
@@ -114,11 +119,7 @@ def test_a_movie_focal_from_its_metadata(walk, tmp_path):
     from cwloc.clip.read import open_clip
 
     scene, clip = walk
-    movie = tmp_path / "walk.mp4"
-    writer = cv2.VideoWriter(str(movie), cv2.VideoWriter_fourcc(*"mp4v"), 12.0, (400, 300))
-    for i in range(5):
-        writer.write(cv2.imread(str(clip.root / "frames" / f"frame_{i:04d}.png")))
-    writer.release()
+    movie = _movie(clip, tmp_path / "walk.mp4", "mp4v")
     assert open_clip(movie).intrinsics is None
     _add_focal_35mm(movie, "30.29mm")
     opened = open_clip(movie)
