@@ -389,6 +389,10 @@ class ClipParams:
     max_turn: float = param(
         360.0, "Turn at most (°/s)", "Degrees per second the camera turns at most: a tracked "
         "pose turned farther from the predicted one is not confirmed", CLIP)  # fmt: skip
+    max_accel: float = param(
+        30.0, "Acceleration at most", "Model units per second² the camera accelerates at most "
+        "(a walking camera's head bob is about 3 m/s²): a frame the smoother rejects whose "
+        "centre would need more between its neighbours is interpolated", CLIP)  # fmt: skip
     zoom: bool = param(
         False, "Zooming clip", "The focal length changes during the clip: each frame keeps "
         "its own estimated focal (P4Pf), keyframed as the camera's lens; off: one focal for "
@@ -403,8 +407,8 @@ class ClipParams:
             raise CwlocError("first_frame must be ≥ 0 and frame_step ≥ 1")
         if self.last_frame != -1 and self.last_frame < self.first_frame:
             raise CwlocError("last_frame must be ≥ first_frame (or -1: the last)")
-        if min(self.fps, self.track_radius, self.max_speed, self.max_turn) <= 0:
-            raise CwlocError("fps, track_radius, max_speed and max_turn must be > 0")
+        if min(self.fps, self.track_radius, self.max_speed, self.max_turn, self.max_accel) <= 0:
+            raise CwlocError("fps, track_radius, max_speed, max_turn and max_accel must be > 0")
         if not 0 < self.track_scale <= 1:
             raise CwlocError("track_scale must be in (0, 1]")
         if self.track_wide_radius < 0:

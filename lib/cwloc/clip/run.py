@@ -316,8 +316,10 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
     variance; under Gaussian pixel noise the true pose passes 99 % of the time), else the
     frame keeps its own pose (the fit lags behind real motion there). A frame is an outlier
     (``interpolated``, the fit between its neighbours) only when the smoother gave it no
-    weight and the clip's speed bound (``max_speed``, ``max_turn``) forbids its pose from
-    every posed neighbour's: a jump to a twin, not a fast move."""
+    weight, the fit is outside its confidence region, and the clip's speed bound
+    (``max_speed``, ``max_turn``) forbids its pose from every posed neighbour's or reaching
+    it from them needs more than ``max_accel``: a jump to a twin or off the path and back,
+    not a fast move."""
     if len(frames) == 0:
         return
     posed = np.array([f.raw.localized for f in frames], bool)
@@ -338,19 +340,19 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
             f.status = "interpolated" if path.fitted[k] else "lost"
             continue
         r = f.raw
-        f.outlier = bool(path.outlier[k]) and _unreachable(k, idx, times, poses, cp)
         intr = camera or r.intrinsics
         f.intrinsics = intr
         own = len(r.inlier_xy) and r.inlier_xyz.shape == (len(r.inlier_xy), 3)
         if own:
             f.reprojection_before = _mean_error(r.cam_from_world, intr, r)
+        at = None
+        if f.cam_from_world is not None and own:
+            at = _at_centre(path.center[k], path.rotation[k], intr, r)
+        f.outlier = bool(path.outlier[k]) and at is None and _implausible(k, idx, times, poses, cp)
         if f.outlier:
             f.status = "interpolated"
         else:
             f.status = "localized"
-            at = None
-            if f.cam_from_world is not None and own:
-                at = _at_centre(path.center[k], path.rotation[k], intr, r)
             f.cam_from_world = r.cam_from_world if at is None else at
         if own and f.cam_from_world is not None:
             f.reprojection_after = _mean_error(f.cam_from_world, intr, r)
@@ -411,12 +413,20 @@ ROTATION_ITERATIONS = 5
 STEP = 1e-6  # radians: the numerical Jacobian's step
 
 
-def _unreachable(k: int, idx: np.ndarray, times, poses, cp: ClipParams) -> bool:
-    """Frame ``k``'s pose is beyond the speed bound from its posed neighbours (each side)."""
+def _implausible(k: int, idx: np.ndarray, times, poses, cp: ClipParams) -> bool:
+    """Frame ``k``'s pose is beyond the speed bound from each posed neighbour, or its centre's
+    acceleration between them (the second divided difference) beyond ``max_accel``: a jump
+    off the path and back that no camera makes."""
     at = np.searchsorted(idx, k)
     near = [int(idx[j]) for j in (at - 1, at + 1) if 0 <= j < len(idx) and idx[j] != k]
     if not near:
         return False
+    c = [projection_center(poses[j]) for j in (near[0], k, near[-1])]
+    if len(near) == 2:
+        t0, t1, t2 = times[near[0]], times[k], times[near[1]]
+        accel = 2 * ((c[2] - c[1]) / (t2 - t1) - (c[1] - c[0]) / (t1 - t0)) / (t2 - t0)
+        if np.linalg.norm(accel) > cp.max_accel:
+            return True
     for j in near:
         dt = max(abs(times[k] - times[j]), 1e-6)
         moved = np.linalg.norm(projection_center(poses[k]) - projection_center(poses[j]))
