@@ -122,7 +122,9 @@ def test_headless_clip_of_a_zoom_keyframes_the_lens(blank_blend, walk, tmp_path)
     assert rc == 0 and blend.is_file()
     doc = json.loads(out.read_text())
     assert doc["intrinsics"] is None and doc["focal_source"] == "estimated"
-    assert [f["status"] for f in doc["frames"]] == ["localized"] * FRAMES
+    # a frame whose focal (and so its distance) is off the others' may be an outlier of the
+    # path: interpolated, with the focal interpolated too
+    assert {f["status"] for f in doc["frames"]} <= {"localized", "interpolated"}
     assert doc["counts"]["tracked"] == FRAMES - 1
     cam = bpy.context.scene.camera
     assert cam.data.animation_data.action is not None

@@ -351,6 +351,7 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
         f.outlier = bool(path.outlier[k]) and at is None and _implausible(k, idx, times, poses, cp)
         if f.outlier:
             f.status = "interpolated"
+            f.intrinsics = camera or _focal_at(k, frames, times, [j for j in own_focal if j != k])
         else:
             f.status = "localized"
             f.cam_from_world = r.cam_from_world if at is None else at
@@ -359,9 +360,9 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
 
 
 def _focal_at(k: int, frames: list[FrameResult], times: np.ndarray, own: list[int]):
-    """Frame ``k``'s own intrinsics, or (interpolated frames) the focal interpolated in time
-    between the posed frames' (linear)."""
-    if frames[k].raw.localized and frames[k].raw.intrinsics is not None:
+    """Frame ``k``'s own intrinsics (if in ``own``), or the focal interpolated in time
+    between the ``own`` frames' (linear)."""
+    if k in own:
         return frames[k].raw.intrinsics
     if not own:
         return None
