@@ -75,6 +75,7 @@ TRANSFER_TRIALS = 200  # RANSAC samples of the rigid map
 # A true place failing this test is left a candidate (ambiguous), never reported wrongly.
 UNIQUE_RATE_SHARE = 0.25
 SELF_LEVEL = -3.0
+FIT_SHARE = 0.5  # share of the matched photo features the hypotheses' poses are fitted to
 
 
 @dataclass(eq=False)
@@ -295,6 +296,28 @@ def explains_its_unique(h: Candidate) -> bool:
     return u.log10_ruled_out(UNIQUE_RATE_SHARE * r.rate) > SELF_LEVEL
 
 
+def held_out_fit(
+    index: LocIndex, photo_xy: np.ndarray, feature: np.ndarray, point: np.ndarray,
+    best: PoseEstimate, camera: Intrinsics, estimate_focal: bool, p: LocalizeParams,
+) -> tuple[np.ndarray, np.ndarray, PoseEstimate]:  # fmt: skip
+    """(features, points, best pose) the hypotheses are fitted to: the matches of a random
+    ``FIT_SHARE`` of the matched photo features (seeded by ``p.seed``) and the pose RANSAC
+    fits to them, so the other matches are evidence the fit never saw (module docstring).
+    All the matches and ``best`` when that pose fails (fewer than ``min_inliers``) or stands
+    at another place than ``best``."""
+    matched, inverse = np.unique(feature, return_inverse=True)
+    fit = (np.random.default_rng(p.seed).random(len(matched)) < FIT_SHARE)[inverse.ravel()]
+    xy, xyz = photo_xy[feature[fit]], index.model.xyz[point[fit]]
+    pose = estimate_pose(xy, xyz, camera, estimate_focal, p)
+    if pose is None or pose.num_inliers < p.min_inliers:
+        return feature, point, best
+    gap = np.linalg.norm(projection_center(pose.cam_from_world)
+                         - projection_center(best.cam_from_world))  # fmt: skip
+    if gap > index.place_radius:
+        return feature, point, best
+    return feature[fit], point[fit], pose
+
+
 def verify_place(
     index: LocIndex, photo_xy: np.ndarray, desc: np.ndarray, feature: np.ndarray,
     point: np.ndarray, best: PoseEstimate, camera: Intrinsics, estimate_focal: bool,
@@ -304,6 +327,8 @@ def verify_place(
     if p.place_check == "off":
         first = Candidate(best, feature, point, ~index.point_repeated, verdict="reported")
         return Verdict("localized", [first])
+    feature, point, best = held_out_fit(index, photo_xy, feature, point, best, camera,
+                                        estimate_focal, p)  # fmt: skip
     hyps = hypotheses(index, photo_xy, desc, feature, point, best, camera, estimate_focal, p)
     preds, matches = [], []
     everything = np.arange(len(photo_xy))

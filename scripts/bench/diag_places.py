@@ -1,0 +1,126 @@
+"""Per-photo diagnosis of the place check on the realistic streets (issue 11): why each
+context photo comes back ambiguous. Branch (a): no place *decided* (its unique support not
+beyond the level α / 2H, or it fails ``explains_its_unique``); branch (b): a place decided
+but another not ruled out. Per hypothesis: unique found / predicted, its log10 p, the
+unique points among its RANSAC inliers (left out of the evidence), and log10 p had those
+inliers counted too (the bound a held-out verification could reach).
+
+    PYTHONPATH=scripts .venv/bin/python -m bench.diag_places --seeds 0 1 2 3 4
+
+Only the seeds the place check's constants are chosen on (0-4) should be diagnosed."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import math
+from dataclasses import replace
+
+import cwloc.localizer as localizer_module
+from cwloc.localizer import Localizer
+from cwloc.model.camera import read_intrinsics_file
+from cwloc.params import LocalizeParams
+from cwloc.verify import places
+from cwloc.verify.guided import log10_binom_sf
+from cwloc_scenes.street import street_scene
+
+from .data import SCENES
+from .realistic import BENCH_STREET, INDEX_CACHE, _mat, _right
+
+log = logging.getLogger(__name__)
+
+
+def _observe():
+    """Wrap the engine's place check to keep its last verdict and hypotheses (observes only)."""
+    seen = {"fitted": {}}
+    original, original_evidence = places.verify_place, places.evidence
+
+    def wrapped(*args, **kwargs):
+        verdict = original(*args, **kwargs)
+        seen["verdict"] = verdict
+        return verdict
+
+    def evidence(index, pred, matches, fitted, claimed):
+        ev = original_evidence(index, pred, matches, fitted, claimed)
+        seen["fitted"][id(ev)] = int((~index.point_repeated[fitted]).sum())
+        return ev
+
+    localizer_module.verify_place = wrapped
+    places.evidence = evidence
+    return seen
+
+
+def _row(h, fitted: dict, truth_places) -> str:
+    u, r = h.evidence.unique, h.evidence.repeated
+    c = fitted[id(h.evidence)]  # unique points among the inliers the evidence left out
+    n = u.predicted
+    bound = log10_binom_sf(u.support + c, n + c, u.expected / n if n else 0.0)
+    at = [j for j, t in enumerate(truth_places) if _right(h.pose.cam_from_world, t)]
+    return (f"    {h.verdict or '-':18s} place {at[0] if at else '?'} inl {h.num_inliers:4d} "
+            f"uniq-inl {c:3d} | U {u.support}/{u.found}/{n} exp {u.expected:.1f} "
+            f"log10p {u.log10_p:6.1f} (with inliers {bound:6.1f}) | R {r.found}/{r.predicted} "
+            f"log10p {r.log10_p:6.1f} | ruled_out {h.log10_ruled_out:6.1f} "
+            f"explains {places.explains_its_unique(h)}")  # fmt: skip
+
+
+def diagnose(
+    seed: int, method: str, seen: dict, summary: collections.Counter, verbose: bool
+) -> None:
+    scene = street_scene(replace(BENCH_STREET, seed=seed), SCENES)
+    loc = Localizer.open(scene.root, cache_dir=INDEX_CACHE)
+    intr = read_intrinsics_file(scene.intrinsics_file)
+    params = LocalizeParams(method=method)
+    for p in scene.photos:
+        if p.kind != "context":
+            continue
+        seen["fitted"].clear()
+        seen.pop("verdict", None)
+        res = loc.localize(scene.path(p), params, intr[p.name])
+        truth = [_mat(t) for t in p.places] or [_mat(p.pose)]
+        if res.status == "localized":
+            summary[
+                (method, "correct" if _right(res.cam_from_world, _mat(p.pose)) else "WRONG")
+            ] += 1
+            continue
+        v = seen.get("verdict")
+        if v is None or res.status == "not_localized":
+            summary[(method, "not_localized")] += 1
+            continue
+        hyps = v.candidates + v.rejected
+        level = math.log10(params.verify_alpha / (2 * len(hyps)))
+        has_true = any(_right(h.pose.cam_from_world, _mat(p.pose)) for h in v.candidates)
+        decided = [h for h in hyps if h.evidence.unique.log10_p <= level]
+        explains = [h for h in decided if places.explains_its_unique(h)]
+        if not decided:
+            branch = "a: no unique p beyond level"
+        elif not explains:
+            branch = "a: explains_its_unique failed"
+        else:
+            branch = "b: decided, another not ruled out"
+        summary[(method, f"ambiguous {'true' if has_true else 'MISSING'} {branch}")] += 1
+        if verbose:
+            print(f"seed {seed} {method} {p.name} true place {p.true_place}: {res.status}, "
+                  f"{branch}, level {level:.1f}")  # fmt: skip
+            for h in hyps:
+                print(_row(h, seen["fitted"], truth))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--methods", nargs="+", default=["cw", "global"])
+    ap.add_argument("-q", "--quiet", action="store_true", help="the summary only")
+    a = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    summary: collections.Counter = collections.Counter()
+    seen = _observe()
+    for seed in a.seeds:
+        for m in a.methods:
+            diagnose(seed, m, seen, summary, not a.quiet)
+    for k, n in sorted(summary.items()):
+        print(f"{k[0]:8s} {k[1]:50s} {n}")
+
+
+if __name__ == "__main__":
+    main()
