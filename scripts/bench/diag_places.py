@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
-import math
 from dataclasses import replace
 
 import cwloc.localizer as localizer_module
@@ -88,7 +87,7 @@ def diagnose(
             summary[(method, "not_localized")] += 1
             continue
         hyps = v.candidates + v.rejected
-        level = math.log10(params.verify_alpha / (2 * len(hyps)))
+        level = v.level
         has_true = any(_right(h.pose.cam_from_world, _mat(p.pose)) for h in v.candidates)
         decided = [h for h in hyps if h.evidence.unique.log10_p <= level]
         explains = [h for h in decided if places.explains_its_unique(h)]

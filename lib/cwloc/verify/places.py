@@ -5,9 +5,21 @@ the matches it leaves out; and one pose per place where the look-alikes of its i
 repeated structure stand (:func:`look_alike_places`). Each is verified by guided matching
 (``guided.py``): support on unique and on repeated structure, against what chance gives.
 
-*Decision*, at false-alarm rate α (``verify_alpha``) per photo. Each of the 2H positive
-tests (H hypotheses; unique and repeated structure) is made at α / 2H: by Bonferroni, the
-chance that a pose whose support chance explains passes any of them is at most α.
+*Held-out verification* (as ``clip/track.py`` does for clips): the matched photo features
+are split at random in two halves; in each *fold* the hypotheses are fitted to one half's
+matches only (RANSAC, rival and look-alikes), and the other half's matches, which the fit
+never saw, count as evidence like any predicted point (the guided matching re-finds them;
+under the null, a place the photo does not show, their features are as unrelated to its
+points as any other feature, so the chance model holds). A pose's own inliers agree with
+it by construction and stay left out. A fold whose pose fails (fewer than ``min_inliers``)
+or stands at another place than the method's pose is dropped; with no fold, the method's
+pose on all the matches, its inliers left out (as before). The first fold that reports a
+pose decides; else the first ambiguous verdict.
+
+*Decision*, at false-alarm rate α (``verify_alpha``) per photo. Each of the 2HF positive
+tests (H hypotheses of a fold, unique and repeated structure, F ≤ 2 folds) is made at
+α / 2HF: by Bonferroni, the chance that a pose whose support chance explains passes any of
+them, in either fold, is at most α.
 
 - No hypothesis supported beyond chance: ``not_localized`` (a weak or wrong pose).
 - The *decided* place: the one whose unique structure is found beyond chance, the
@@ -75,7 +87,6 @@ TRANSFER_TRIALS = 200  # RANSAC samples of the rigid map
 # A true place failing this test is left a candidate (ambiguous), never reported wrongly.
 UNIQUE_RATE_SHARE = 0.25
 SELF_LEVEL = -3.0
-FIT_SHARE = 0.5  # share of the matched photo features the hypotheses' poses are fitted to
 
 
 @dataclass(eq=False)
@@ -127,9 +138,10 @@ class Verdict:
 
     status: str  # localized | ambiguous | not_localized
     candidates: list[Candidate]
-    margin: float = 0.0  # decades by which the deciding p-value passed α / 2H (inf: p = 0)
+    margin: float = 0.0  # decades by which the deciding p-value passed α / 2HF (inf: p = 0)
     rejected: list[Candidate] = field(default_factory=list)  # hypotheses ruled out
     reason: str = ""
+    level: float = 0.0  # log10 α / 2HF, the level every p-value was tested at
 
 
 def find_rival(
@@ -271,17 +283,18 @@ def hypotheses(
 
 
 def refine_on_guided(
-    h: Candidate, points: np.ndarray, features: np.ndarray, photo_xy: np.ndarray,
-    index: LocIndex, p: LocalizeParams,
+    h: Candidate, matched: tuple[np.ndarray, np.ndarray], points: np.ndarray,
+    features: np.ndarray, photo_xy: np.ndarray, index: LocIndex, p: LocalizeParams,
 ) -> None:  # fmt: skip
-    """Refine a kept place's pose on its matches and its guided matches (``points`` matched
-    to ``features``): the guided matching finds several times the matches a method's
-    budget (N_B) leaves, all predicted by the pose, so the pose it reports is fitted to
-    the whole view of the place. Its matches whose feature the guided matching matched
-    again are replaced."""
-    keep = ~np.isin(h.feature, features)
-    feature = np.r_[h.feature[keep], features]
-    point = np.r_[h.point[keep], points]
+    """Refine a kept place's pose on its ``matched`` (features, points) (a fold's pose: all
+    the method's matches, both halves) and its guided matches (``points`` matched to
+    ``features``): the guided matching finds several times the matches a method's budget
+    (N_B) leaves, all predicted by the pose, so the pose it reports is fitted to the whole
+    view of the place. Matches whose feature the guided matching matched again are
+    replaced."""
+    keep = ~np.isin(matched[0], features)
+    feature = np.r_[matched[0][keep], features]
+    point = np.r_[matched[1][keep], points]
     pose = refine_pose(h.pose, photo_xy[feature], index.model.xyz[point], p)
     if pose is not h.pose:
         h.pose, h.feature, h.point = pose, feature, point
@@ -296,26 +309,29 @@ def explains_its_unique(h: Candidate) -> bool:
     return u.log10_ruled_out(UNIQUE_RATE_SHARE * r.rate) > SELF_LEVEL
 
 
-def held_out_fit(
+def held_out_folds(
     index: LocIndex, photo_xy: np.ndarray, feature: np.ndarray, point: np.ndarray,
     best: PoseEstimate, camera: Intrinsics, estimate_focal: bool, p: LocalizeParams,
-) -> tuple[np.ndarray, np.ndarray, PoseEstimate]:  # fmt: skip
-    """(features, points, best pose) the hypotheses are fitted to: the matches of a random
-    ``FIT_SHARE`` of the matched photo features (seeded by ``p.seed``) and the pose RANSAC
-    fits to them, so the other matches are evidence the fit never saw (module docstring).
-    All the matches and ``best`` when that pose fails (fewer than ``min_inliers``) or stands
-    at another place than ``best``."""
+) -> list[tuple[np.ndarray, np.ndarray, PoseEstimate]]:  # fmt: skip
+    """The folds of the held-out verification: (features, points, best pose) the
+    hypotheses are fitted to. The matched photo features split at random in two halves
+    (seeded by ``p.seed``); each half's matches and the pose RANSAC fits to them, so the
+    other half's matches are evidence that fit never saw (module docstring). A half whose
+    pose fails (fewer than ``min_inliers``) or stands at another place than ``best`` is no
+    fold; with no fold, all the matches and ``best`` (its own inliers left out)."""
     matched, inverse = np.unique(feature, return_inverse=True)
-    fit = (np.random.default_rng(p.seed).random(len(matched)) < FIT_SHARE)[inverse.ravel()]
-    xy, xyz = photo_xy[feature[fit]], index.model.xyz[point[fit]]
-    pose = estimate_pose(xy, xyz, camera, estimate_focal, p)
-    if pose is None or pose.num_inliers < p.min_inliers:
-        return feature, point, best
-    gap = np.linalg.norm(projection_center(pose.cam_from_world)
-                         - projection_center(best.cam_from_world))  # fmt: skip
-    if gap > index.place_radius:
-        return feature, point, best
-    return feature[fit], point[fit], pose
+    half = (np.random.default_rng(p.seed).random(len(matched)) < 0.5)[inverse.ravel()]
+    folds = []
+    for fit in (half, ~half):
+        xy, xyz = photo_xy[feature[fit]], index.model.xyz[point[fit]]
+        pose = estimate_pose(xy, xyz, camera, estimate_focal, p)
+        if pose is None or pose.num_inliers < p.min_inliers:
+            continue
+        gap = np.linalg.norm(projection_center(pose.cam_from_world)
+                             - projection_center(best.cam_from_world))  # fmt: skip
+        if gap <= index.place_radius:
+            folds.append((feature[fit], point[fit], pose))
+    return folds or [(feature, point, best)]
 
 
 def verify_place(
@@ -327,8 +343,23 @@ def verify_place(
     if p.place_check == "off":
         first = Candidate(best, feature, point, ~index.point_repeated, verdict="reported")
         return Verdict("localized", [first])
-    feature, point, best = held_out_fit(index, photo_xy, feature, point, best, camera,
-                                        estimate_focal, p)  # fmt: skip
+    folds = held_out_folds(index, photo_xy, feature, point, best, camera, estimate_focal, p)
+    verdicts = []
+    for fold in folds:
+        verdicts.append(_decide(index, photo_xy, desc, *fold, camera, estimate_focal, p,
+                                len(folds), (feature, point)))  # fmt: skip
+        if verdicts[-1].status == "localized":
+            return verdicts[-1]
+    return next((v for v in verdicts if v.status == "ambiguous"), verdicts[0])
+
+
+def _decide(
+    index: LocIndex, photo_xy: np.ndarray, desc: np.ndarray, feature: np.ndarray,
+    point: np.ndarray, best: PoseEstimate, camera: Intrinsics, estimate_focal: bool,
+    p: LocalizeParams, folds: int, matched: tuple[np.ndarray, np.ndarray],
+) -> Verdict:  # fmt: skip
+    """One fold's decision (module docstring), its tests at α / 2HF (F folds); ``matched``:
+    all the method's (features, points), which a pose fitted to the fold's refines on."""
     hyps = hypotheses(index, photo_xy, desc, feature, point, best, camera, estimate_focal, p)
     preds, matches = [], []
     everything = np.arange(len(photo_xy))
@@ -347,7 +378,7 @@ def verify_place(
         others = [preds[j].claimed for j in range(len(hyps)) if j != i]
         claimed = np.unique(np.concatenate(others)) if others else np.zeros(0, np.int64)
         h.evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed)
-    level = math.log10(p.verify_alpha / (2 * len(hyps)))  # log10 α / 2H
+    level = math.log10(p.verify_alpha / (2 * len(hyps) * folds))  # log10 α / 2HF
     ps = {id(h): (h.evidence.unique.log10_p, h.evidence.repeated.log10_p) for h in hyps}
     supported = [h for h in hyps if min(ps[id(h)]) <= level]
     if not supported:
@@ -358,7 +389,7 @@ def verify_place(
                        f"support not beyond chance: unique {ev.unique.support} of "
                        f"{ev.unique.predicted} (chance {ev.unique.expected:.1f}), repeated "
                        f"{ev.repeated.support} of {ev.repeated.predicted} (chance "
-                       f"{ev.repeated.expected:.1f})")  # fmt: skip
+                       f"{ev.repeated.expected:.1f})", level)  # fmt: skip
     decided = [h for h in supported if ps[id(h)][0] <= level and explains_its_unique(h)]
     kind = 0 if decided else 1  # unique, else repeated structure
     top = min(decided or supported, key=lambda h: ps[id(h)][kind])
@@ -383,8 +414,9 @@ def verify_place(
     margin = level - ps[id(top)][kind]
     for h in kept:
         i = hyps.index(h)
-        refine_on_guided(h, preds[i].points[matches[i].found],
+        own = matched if h.feature is feature else (h.feature, h.point)
+        refine_on_guided(h, own, preds[i].points[matches[i].found],
                          matches[i].feature[matches[i].found], photo_xy, index, p)  # fmt: skip
     if ambiguous:  # the pose fitted to the most inliers first: the one the sanity check sees
         kept.sort(key=lambda h: -h.num_inliers)
-    return Verdict("ambiguous" if ambiguous else "localized", kept, margin, rejected)
+    return Verdict("ambiguous" if ambiguous else "localized", kept, margin, rejected, "", level)
