@@ -16,6 +16,8 @@ import collections
 import logging
 from dataclasses import replace
 
+import numpy as np
+
 import cwloc.localizer as localizer_module
 from cwloc.localizer import Localizer
 from cwloc.model.camera import read_intrinsics_file
@@ -42,7 +44,10 @@ def _observe():
 
     def evidence(index, pred, matches, fitted, claimed):
         ev = original_evidence(index, pred, matches, fitted, claimed)
-        seen["fitted"][id(ev)] = int((~index.point_repeated[fitted]).sum())
+        keep = ~np.isin(pred.points, fitted)
+        found = matches.found[keep] & ~index.point_repeated[pred.points[keep]]
+        lost = int((found & np.isin(matches.feature[keep], claimed)).sum())
+        seen["fitted"][id(ev)] = (int((~index.point_repeated[fitted]).sum()), lost)
         return ev
 
     localizer_module.verify_place = wrapped
@@ -52,12 +57,14 @@ def _observe():
 
 def _row(h, fitted: dict, truth_places) -> str:
     u, r = h.evidence.unique, h.evidence.repeated
-    c = fitted[id(h.evidence)]  # unique points among the inliers the evidence left out
+    # unique points among the inliers the evidence left out; found unique points whose
+    # feature another place claims (the rest of found - support: amid repeated points)
+    c, lost = fitted[id(h.evidence)]
     n = u.predicted
     bound = log10_binom_sf(u.support + c, n + c, u.expected / n if n else 0.0)
     at = [j for j, t in enumerate(truth_places) if _right(h.pose.cam_from_world, t)]
     return (f"    {h.verdict or '-':18s} place {at[0] if at else '?'} inl {h.num_inliers:4d} "
-            f"uniq-inl {c:3d} | U {u.support}/{u.found}/{n} exp {u.expected:.1f} "
+            f"uniq-inl {c:3d} | U {u.support}/{u.found}/{n} claimed {lost} exp {u.expected:.1f} "
             f"log10p {u.log10_p:6.1f} (with inliers {bound:6.1f}) | R {r.found}/{r.predicted} "
             f"log10p {r.log10_p:6.1f} | ruled_out {h.log10_ruled_out:6.1f} "
             f"explains {places.explains_its_unique(h)}")  # fmt: skip
