@@ -98,8 +98,8 @@ class IndexParams:
         1, "Neighbour tree iterations", "k-means iterations per node building that tree", INDEX
     )
     vnn_checks: int = param(
-        16, "Neighbour search effort", "FLANN leaves checked per view when searching its v_NN",
-        INDEX)  # fmt: skip
+        32, "Neighbour search effort", "FLANN leaves checked per 3D point when searching the "
+        "v_NN of its views", INDEX)  # fmt: skip
 
     def __post_init__(self) -> None:
         if min(self.kcover_seed_k, self.kcover_seed_max, self.kcover_k) < 1:

@@ -1,10 +1,13 @@
-"""The faster index build (v_NN by a FLANN k-means tree) against the former one (kd-trees,
-64 checks) on the generated street: place-check flags bit for bit, v_NN never below the exact
-distance, and the build's stages reported as one progress bar."""
+"""The faster index build (v_NN by a FLANN k-means tree, once per point; the look-alike search
+skipped where implied) on the generated street: place-check flags bit for bit as kd-trees for
+v_NN (64 checks) and as the flags' definition, v_NN never below the exact distance, and the
+build's stages reported as one progress bar."""
 
+import cv2
 import numpy as np
 import pytest
 
+from cwloc.cw import repetition
 from cwloc.cw.index import build_index, csr, exact_nearest
 from cwloc.model.reader import load_model, resolve_paths
 from cwloc.params import IndexParams
@@ -28,6 +31,24 @@ def test_place_check_flags_unchanged_by_the_faster_build(builds):
     np.testing.assert_array_equal(fast.point_repeated, former.point_repeated)
     for name in ("image_cluster", "view_cluster", "point_clusters", "point_images"):
         np.testing.assert_array_equal(getattr(fast, name), getattr(former, name))
+
+
+def test_lazy_look_alike_search_flags_as_searching_every_point(builds):
+    """repetition.py skips the look-alike search of points whose neighbourhoods are decided
+    without them: its flags are those of the definition, every point searched."""
+    model, fast, *_ = builds
+    views, starts = csr(model.view_point, np.arange(model.num_views), model.num_points)
+    idx, d2 = fast.flann.knnSearch(fast.descriptors[views[starts[:-1]]], repetition.NEIGHBOURS,
+                                   params={"checks": fast.params.nn_checks})  # fmt: skip
+    xyz = model.xyz
+    far = np.linalg.norm(xyz[model.view_point[idx]] - xyz[:, None], axis=2) > fast.place_radius
+    direct = (far & (np.sqrt(d2) <= repetition.MAX_DISTANCE)).any(1)
+    cv2.setRNGSeed(fast.params.cluster_seed)  # the 3D tree of the build
+    tree = cv2.flann_Index(xyz.astype(np.float32), {"algorithm": 1, "trees": 1})
+    k = repetition.SMOOTH_NEIGHBOURS
+    near, _ = tree.knnSearch(xyz.astype(np.float32), k, params={"checks": 4 * k})
+    flags = direct[near].mean(1) >= repetition.SMOOTH_SHARE
+    np.testing.assert_array_equal(fast.point_repeated, flags)
 
 
 def test_v_nn_is_an_upper_bound_of_the_exact_distance(builds):

@@ -24,15 +24,18 @@ from cwloc.progress import CancelToken, ProgressFn, Stages, check
 log = logging.getLogger(__name__)
 
 # clusters up to this many views get exact v_NN, larger ones FLANN: exact costs O(n) per view
-# (555 µs per view in a 21k-view cluster, one thread). FLANN's hierarchical k-means tree
-# (branching 16, 1 iteration, 16 checks) against its kd-trees (4 trees, 64 checks), on a
-# 19.6k-view cluster of the generated street, 1500 views compared with exact search: 31 µs
-# against 69 µs CPU per view; v_NN overestimated by 3.9 % against 2.1 % at the median (18 %
-# against 12 % at p90), exact for 34 % against 36 % of the views. An overestimated v_NN only
-# loosens the t-ratio.
+# (555 µs per view in a 21k-view cluster, one thread). The views of one 3D point in a cluster
+# are near-duplicates (3.5 per point in the 1M-view scene's clusters), so FLANN searches once
+# per point, from its first view, and every view of the point is compared exactly with the
+# views of other points that search found. FLANN's hierarchical k-means tree (branching 16,
+# 1 iteration) searched per point with 32 checks against per view with 16 (the build until
+# this change), in 5 of the 50 clusters of the 1M-view scene, 2500 views compared with exact
+# search: 14.8 against 20.1 s CPU per 1M views; v_NN overestimated by 1.5 % against 3.5 % at
+# the median (14 % against 17 % at p90), exact for 42 % against 34 % of the views. An
+# overestimated v_NN only loosens the t-ratio.
 _EXACT_NN_MAX = 4096
 _FLANN_KD, _FLANN_KMEANS = 1, 2
-_VNN_K = (8, 128)  # neighbours searched for v_NN; the second search for views not resolved
+_VNN_K = (16, 128)  # neighbours searched for v_NN per point; per view where none was another's
 # shares of the build's time (generated street, 5 clusters of ~18k views), for the progress bar
 _OPEN_STAGES = {"reading model": 10, "building index": 90}
 _BUILD_STAGES = {"clustering": 2, "kd-trees": 8, "v_NN per cluster": 60, "repeated structure": 30}
@@ -44,6 +47,14 @@ def csr(keys: np.ndarray, values: np.ndarray, num_keys: int) -> tuple[np.ndarray
     order = np.argsort(keys, kind="stable")
     starts = np.searchsorted(keys[order], np.arange(num_keys + 1))
     return values[order], starts
+
+
+def distinct_per_point(
+    view_point: np.ndarray, value: np.ndarray, num_values: int, num_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """CSR of the distinct ``value`` (int32, sorted) of each point's views."""
+    pairs = np.unique(view_point.astype(np.int64) * num_values + value)
+    return csr(pairs // num_values, (pairs % num_values).astype(np.int32), num_points)
 
 
 @dataclass
@@ -142,10 +153,10 @@ def build_index(
     c = int(image_cluster.max()) + 1
     views = np.arange(model.num_views)
     cluster_views, cluster_start = csr(view_cluster, views, c)
-    pc = np.unique(np.stack([model.view_point, view_cluster], 1), axis=0)
-    point_clusters, pc_start = csr(pc[:, 0], pc[:, 1].astype(np.int32), model.num_points)
-    pi = np.unique(np.stack([model.view_point, model.view_image], 1), axis=0)
-    point_images, pi_start = csr(pi[:, 0], pi[:, 1].astype(np.int32), model.num_points)
+    point_clusters, pc_start = distinct_per_point(model.view_point, view_cluster, c,
+                                                  model.num_points)  # fmt: skip
+    point_images, pi_start = distinct_per_point(model.view_point, model.view_image,
+                                                model.num_images, model.num_points)  # fmt: skip
     check(cancel)
     repeated_progress = stages.stage("repeated structure")
     first_view = csr(model.view_point, views, model.num_points)
@@ -153,7 +164,7 @@ def build_index(
     radius = place_radius(model)
     cv2.setRNGSeed(params.cluster_seed)  # its 3D tree: flags independent of the v_NN search
     repeated = repeated_points(flann, desc, model.view_point, first_view, model.xyz, radius,
-                               params.nn_checks)  # fmt: skip
+                               params.nn_checks, repeated_progress)  # fmt: skip
     repeated_progress("repeated structure", 1.0)
     index = LocIndex(
         model, key, params, image_cluster, view_cluster, nn, cluster_views, cluster_start,
@@ -217,19 +228,35 @@ def _approx_other_nn(desc: np.ndarray, point: np.ndarray, params: IndexParams) -
     if params.vnn_branching == 0:  # randomized kd-trees instead (the index's until issue 13)
         tree = {"algorithm": _FLANN_KD, "trees": params.trees}
     flann = cv2.flann_Index(desc, tree)
-    out = np.full(len(desc), np.inf, dtype=np.float32)
-    todo = np.arange(len(desc))
-    for k in _VNN_K:
-        if len(todo) == 0:
-            break
-        idx, d2 = flann.knnSearch(
-            desc[todo], min(k, len(desc)), params={"checks": params.vnn_checks}
-        )
+    search = {"checks": params.vnn_checks}
+    order = np.argsort(point, kind="stable")
+    first = np.r_[True, point[order][1:] != point[order][:-1]]
+    row = np.empty(len(desc), dtype=np.int64)
+    row[order] = np.cumsum(first) - 1  # each view's point, as a row of the per-point search
+    found, _ = flann.knnSearch(desc[order[first]], min(_VNN_K[0], len(desc)), params=search)
+    out = _nearest_of_others(desc, point, found, row)
+    todo = np.flatnonzero(np.isinf(out))
+    if len(todo):
+        idx, d2 = flann.knnSearch(desc[todo], min(_VNN_K[1], len(desc)), params=search)
         other = point[idx] != point[todo, None]
-        found = other.any(1)
-        first = other.argmax(1)
-        out[todo[found]] = np.sqrt(d2[found, first[found]])
-        todo = todo[~found]
+        hit = other.any(1)
+        out[todo[hit]] = np.sqrt(d2[hit, other.argmax(1)[hit]])
+    return out
+
+
+def _nearest_of_others(
+    desc: np.ndarray, point: np.ndarray, found: np.ndarray, row: np.ndarray, block: int = 1024
+) -> np.ndarray:
+    """Each view's exact distance to the nearest of ``found[row[view]]`` (views) of another
+    point than its own; inf when there is none. Blocks small enough to stay in cache."""
+    sq = np.einsum("ij,ij->i", desc, desc)
+    out = np.empty(len(desc), dtype=np.float32)
+    for s in range(0, len(desc), block):
+        q = slice(s, s + block)
+        c = found[row[q]]
+        d2 = sq[q, None] + sq[c] - 2.0 * np.einsum("ij,ikj->ik", desc[q], desc[c])
+        d2[(c < 0) | (point[c] == point[q, None])] = np.inf
+        out[q] = np.sqrt(np.maximum(d2.min(1), 0))
     return out
 
 
