@@ -149,11 +149,14 @@ def find_rival(
     estimate_focal: bool, p: LocalizeParams,
 ) -> PoseEstimate | None:  # fmt: skip
     """The best pose on the matches ``best`` leaves out, if it stands at another place
-    (camera centres farther apart than the index's place radius)."""
+    (camera centres farther apart than the index's place radius). A rival needs
+    ``p.min_inliers`` of them: RANSAC stops when a pose of that inlier ratio would have been
+    found at its confidence (when there is no rival, it ran to its 10,000-trial cap)."""
     keep = ~best.inlier_mask
     if keep.sum() < p.min_inliers:
         return None
-    pose = estimate_pose(xy[keep], xyz[keep], camera, estimate_focal, p)
+    ratio = max(0.01, p.min_inliers / keep.sum())
+    pose = estimate_pose(xy[keep], xyz[keep], camera, estimate_focal, p, ratio)
     if pose is None or pose.num_inliers < p.min_inliers:
         return None
     gap = np.linalg.norm(projection_center(pose.cam_from_world)

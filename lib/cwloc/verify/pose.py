@@ -37,9 +37,11 @@ def estimate_pose(
     intrinsics: Intrinsics,
     estimate_focal: bool,
     p: LocalizeParams,
+    min_inlier_ratio: float = 0.01,
 ) -> PoseEstimate | None:
     """None when RANSAC finds no model or the focal is outside the sane range. RANSAC at
-    ``p.max_error`` px, seeded by ``p.seed``; ``p.pose_solver``: ``p3p`` (P3P / P4Pf
+    ``p.max_error`` px, seeded by ``p.seed``, its trials bounded by those that find a model
+    of ``min_inlier_ratio`` at its confidence; ``p.pose_solver``: ``p3p`` (P3P / P4Pf
     LO-RANSAC) or ``dlt6`` (:func:`estimate_pose_dlt6`)."""
     if p.pose_solver == "dlt6":
         return estimate_pose_dlt6(xy, xyz, intrinsics, estimate_focal, p.max_error, p.seed)
@@ -50,7 +52,7 @@ def estimate_pose(
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.estimate_focal_length = estimate_focal
     est.ransac.max_error = max_error
-    est.ransac.min_inlier_ratio = 0.01
+    est.ransac.min_inlier_ratio = min_inlier_ratio
     est.ransac.random_seed = seed
     ref = pycolmap.AbsolutePoseRefinementOptions()
     ref.refine_focal_length = estimate_focal
