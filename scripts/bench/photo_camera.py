@@ -16,7 +16,7 @@ import numpy as np
 
 from cwloc.localizer import Localizer
 from cwloc.model.camera import pose_errors
-from cwloc.params import LocalizeParams
+from cwloc.params import IndexParams, LocalizeParams
 
 from .data import BENCH_CACHE, REPO
 from .eval import Outcome, Query, summarize
@@ -143,11 +143,11 @@ def _peer_ratio(b, label: str, count: int) -> tuple[list[list], dict]:
 
 
 def index_build_comparison(root: Path, clusters: int) -> dict:
-    """The former v_NN search (kd-trees, 64 checks) against the new one on the same model, in
-    one process: CPU per stage, the place-check flags bit for bit, v_NN against exact."""
+    """v_NN searched in kd-trees (64 checks, the index's until issue 13) against the default
+    k-means tree on the same model, in one process: CPU per stage, the place-check flags bit
+    for bit, v_NN against exact."""
     from cwloc.cw.index import build_index, csr, exact_nearest
     from cwloc.model.reader import load_model, resolve_paths
-    from cwloc.params import IndexParams
 
     model = load_model(resolve_paths(root))
     out = {"views": int(model.num_views), "clusters": clusters}
@@ -197,18 +197,20 @@ def _over_exact(build: dict) -> str:
     return f"{fmt(build.get('vnn_over_exact_median'))} / {fmt(build.get('vnn_over_exact_p90'))}"
 
 
-def build_table(build: dict) -> str:
+def build_table(build: dict, label: str) -> str:
     """The index build comparison as markdown."""
     md = ""
-    md += "\n\nIndex build, former v_NN search (kd-trees, 64 checks) against the new one "
-    md += f"(k-means tree, 16 checks), generated T in 5 clusters ({build['views']:,} views):\n\n"
+    md += "\n\nIndex build, v_NN searched in kd-trees (64 checks) against the default k-means "
+    md += f"tree ({IndexParams().vnn_checks} checks), both once per 3D point, generated {label} "
+    md += f"in {build['clusters']} clusters ({build['views']:,} views), CPU measured on it:\n\n"
     md += table(
-        ["build", "CPU s", "CPU s per 1M views (linear)", "stages (CPU s)",
+        ["build", "CPU s", "CPU s per 1M views", "stages (CPU s)",
          "v_NN over exact: median / p90", "v_NN exact"],
-        [[n, fmt(build[n]["cpu"]), fmt(build[n]["cpu"] / build["views"] * 1e6),
+        [[shown, fmt(build[n]["cpu"]), fmt(build[n]["cpu"] / build["views"] * 1e6),
           ", ".join(f"{k} {v:.2f}" for k, v in build[n]["stages"].items()),
           _over_exact(build[n]),
-          fmt(build[n].get("vnn_exact_share"))] for n in ("former", "new")],
+          fmt(build[n].get("vnn_exact_share"))]
+         for n, shown in (("former", "kd-trees"), ("new", "k-means tree (default)"))],
     )  # fmt: skip
     md += f"\n\nPlace-check flags bit for bit equal: {fmt(build['flags_equal'])} "
     md += f"({build['flags']:,} repeated points)."
@@ -218,7 +220,9 @@ def build_table(build: dict) -> str:
 def section_photo_camera(b) -> None:
     from .data import FIXTURE, scene_ready, size_series
 
-    build = index_build_comparison(b.scene("T").root, 5)
+    xl = [s.spec for s in size_series() if s.label == "XL"]
+    on = "XL" if not b.cfg.quick and xl and scene_ready(xl[0]) else "T"  # the 1M-view scene
+    build = index_build_comparison(b.scene(on).root, 50 if on == "XL" else 5)
     log.info("index build: %s", build)
     peer_rows, peer = _peer_ratio(b, "T", 3 if b.cfg.quick else 6)
     index_cache = BENCH_CACHE / "index"
@@ -258,7 +262,7 @@ def section_photo_camera(b) -> None:
     md += "\n\nCOLMAP registration against cw, SIFT included on both sides (CPU s):\n\n"
     md += table(["query", "COLMAP registered", "COLMAP CPU s", "cw today CPU s",
                  "cw new CPU s", "× today", "× new"], peer_rows)  # fmt: skip
-    md += build_table(build)
+    md += build_table(build, on)
     b.report.add("Photo to camera (end to end per photo, today's defaults vs anytime passes)",
                  md, "photo_camera", data)  # fmt: skip
 

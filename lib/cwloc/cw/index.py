@@ -36,9 +36,9 @@ log = logging.getLogger(__name__)
 _EXACT_NN_MAX = 4096
 _FLANN_KD, _FLANN_KMEANS = 1, 2
 _VNN_K = (16, 128)  # neighbours searched for v_NN per point; per view where none was another's
-# shares of the build's time (generated street, 5 clusters of ~18k views), for the progress bar
+# shares of the build's time (the 1M-view scene, 50 clusters), for the progress bar
 _OPEN_STAGES = {"reading model": 10, "building index": 90}
-_BUILD_STAGES = {"clustering": 2, "kd-trees": 8, "v_NN per cluster": 60, "repeated structure": 30}
+_BUILD_STAGES = {"clustering": 2, "kd-trees": 15, "v_NN per cluster": 30, "repeated structure": 53}
 PLACE_RADIUS_FACTOR = 0.25
 
 
