@@ -22,10 +22,16 @@ from cwloc.params import IndexParams, LocalizeParams
 from cwloc.photo.extract_process import ExtractionProcess
 from cwloc.photo.passes import MatchPool, PassRecord, extract_pass, sift_passes
 from cwloc.photo.read import Features, Photo, exif_intrinsics, extract_gray, open_photo, sift_device
+from cwloc.photo.refine import refine_at_full_resolution
 from cwloc.progress import CancelToken, ProgressFn, check, report
 from cwloc.results import LocalizationResult
 from cwloc.verify.places import verify_place
-from cwloc.verify.pose import default_intrinsics, estimate_pose, reprojection_errors
+from cwloc.verify.pose import (
+    PoseEstimate,
+    default_intrinsics,
+    estimate_pose,
+    reprojection_errors,
+)
 from cwloc.verify.sanity import implausible_pose
 
 log = logging.getLogger(__name__)
@@ -148,7 +154,40 @@ class Localizer:
                 result.timings[stage] = result.timings.get(stage, 0.0) + seconds
         result.passes = [r.to_json() for r in records]
         result.image_size = records[-1].image_size
+        if result.localized and len(records) < len(passes) and params.refine_megapixels:
+            check(cancel)
+            report(progress, "refining at full resolution", 0.95)
+            self._refine(photo, params, result)
         report(progress, "done", 1.0)
+
+    def _refine(self, photo: Photo, params: LocalizeParams, result: LocalizationResult) -> None:
+        """The coarse pass's pose refined on full-resolution SIFT (photo/refine.py); kept as
+        it was when the refinement finds too few matches or the sanity checks object."""
+        extract = self._extraction.extract if self._extraction else extract_gray
+        coarse = PoseEstimate(result.cam_from_world, result.intrinsics,
+                              np.ones(result.num_inliers, bool),
+                              result.focal_source == "estimated")  # fmt: skip
+        ids = np.searchsorted(self.model.point_ids, result.inlier_point_ids)
+        pose, points, xy, record = refine_at_full_resolution(
+            self.index, photo, coarse, result.image_size, ids, result.inlier_xy, params, extract
+        )
+        result.timings["refinement"] = record.seconds
+        if pose is not None and implausible_pose(self.index, pose.cam_from_world, points, xy,
+                                                 params.min_inliers):  # fmt: skip
+            pose, record.inliers, record.full_resolution_inliers = None, 0, 0
+        result.refinement = record.to_json()
+        log.info("%s: full-resolution refinement: %d crops, %d features, %d matches, %d "
+                 "inliers in %.2f s", photo.path.name, record.crops, record.features,
+                 record.matches, record.inliers, record.seconds)  # fmt: skip
+        if pose is None:
+            return
+        xyz = self.model.xyz[points]
+        result.cam_from_world, result.intrinsics = pose.cam_from_world, pose.intrinsics
+        result.num_inliers = len(points)
+        result.inlier_xy, result.inlier_xyz = xy, xyz
+        result.inlier_point_ids = self.model.point_ids[points]
+        err = reprojection_errors(pose.cam_from_world, pose.intrinsics, xy, xyz)
+        result.mean_reprojection_error = float(err.mean())
 
     def _pass(self, photo, sift, camera, source, params, attempt, pool, progress, cancel, hooks):
         """One SIFT pass and the localization from its features (and the pool's matches)."""

@@ -261,6 +261,11 @@ class LocalizeParams:
     coarse_first_octave: int = param(
         0, "Coarse first octave", "SIFT first octave of the passes before the last", SIFT
     )
+    refine_megapixels: float = param(
+        1.0, "Full-resolution refinement (MP)", "When a coarser pass localizes the photo, its "
+        "pose is refined on SIFT in crops of the full photo around its inliers, this many "
+        "megapixels of SIFT input in all, guided-matched to the model (0: off)", SIFT,
+    )  # fmt: skip
     sift_device: str = param(
         "auto", "SIFT device", "auto: CUDA SIFT when pycolmap is a CUDA build, else the CPU; "
         "cpu; cuda (falls back to the CPU when unavailable)", SIFT)  # fmt: skip
@@ -269,6 +274,8 @@ class LocalizeParams:
         self._check_p2f()
         if self.sift_device not in SIFT_DEVICES:
             raise CwlocError(f"sift_device must be one of {', '.join(SIFT_DEVICES)}")
+        if self.refine_megapixels < 0:
+            raise CwlocError("refine_megapixels must be ≥ 0 (0 = off)")
         if self.coarse_image_size < 0 or self.max_image_size < 16:
             raise CwlocError("coarse_image_size must be ≥ 0 (0 = off), max_image_size ≥ 16")
         if self.method not in METHODS:

@@ -57,6 +57,7 @@ class LocalizationResult:
     margin: float = 0.0  # log10(threshold / p-value) of the place decision (> 0: passed)
     image_size: int = 0  # long side (px) of the SIFT pass the result comes from
     passes: list[dict] = field(default_factory=list)  # each SIFT pass: size, time, features
+    refinement: dict = field(default_factory=dict)  # the full-resolution refinement, if run
 
     @property
     def name(self) -> str:
@@ -94,6 +95,7 @@ class LocalizationResult:
             "margin": self.margin,
             "image_size": self.image_size,
             "passes": self.passes,
+            "refinement": self.refinement,
         }
         if self.cam_from_world is not None:
             out["qvec"] = rotmat_to_qvec(self.cam_from_world[:, :3]).tolist()
