@@ -185,6 +185,7 @@ def store_result(
     obj["cwloc_timings"] = {k: round(float(v), 6) for k, v in result.timings.items()}
     obj["cwloc_counts"] = {k: int(v) for k, v in result.counts.items()}
     obj["cwloc_passes"] = [pass_label(p) for p in result.passes]  # SIFT passes, coarse first
+    obj["cwloc_refinement"] = refinement_label(result.refinement) if result.refinement else ""
     obj["cwloc_params"] = dict(result.params)
     obj["cwloc_index_key"] = index_key
 
@@ -193,6 +194,13 @@ def pass_label(p: dict) -> str:
     """One SIFT pass for the panel: size, octave, features, time, outcome."""
     return (f"{p['image_size']} px, octave {p['first_octave']}: {p['features']} features, "
             f"{p['seconds']:.2f} s, {p['status']}")  # fmt: skip
+
+
+def refinement_label(r: dict) -> str:
+    """The full-resolution refinement for the panel: crops, matches, inliers, time."""
+    kept = "" if r["inliers"] else ", coarse pose kept"
+    return (f"{r['crops']} crops, octave {r['octave']}: {r['matches']} matches, "
+            f"{r['inliers']} inliers, {r['seconds']:.2f} s{kept}")  # fmt: skip
 
 
 def _remove(block) -> None:

@@ -181,6 +181,8 @@ class CWLOC_PT_results(_Panel, bpy.types.Panel):
                     col.label(text=f"{stage}: {seconds:.3f} s")
                 for i, label in enumerate(cam.get("cwloc_passes", [])):
                     col.label(text=f"SIFT pass {i + 1}: {label}")
+                if cam.get("cwloc_refinement"):
+                    col.label(text=f"Full resolution: {cam['cwloc_refinement']}")
                 draw_check_image(box, cam)
 
 

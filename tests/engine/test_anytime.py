@@ -10,6 +10,7 @@ import numpy as np
 import pycolmap
 import pytest
 
+from cwloc.model.camera import pose_errors
 from cwloc.params import LocalizeParams
 from cwloc.photo.passes import sift_passes
 from cwloc.photo.read import extract_gray, open_photo, read_photo, sift_device
@@ -34,6 +35,29 @@ def test_coarse_pass_accepted_on_an_easy_photo(scene, localizer, intrinsics):
     assert doc["image_size"] == result.image_size and doc["passes"] == result.passes
     for key in ("sift_seconds", "seconds", "cpu_seconds", "features", "reduction", "device"):
         assert key in doc["passes"][0]
+
+
+def test_full_resolution_refinement_of_a_coarse_pose(scene, localizer, intrinsics):
+    """A pose accepted from the half-size pass is refined on SIFT in crops of the full photo
+    (photo/refine.py): most of its inliers are then new, full-resolution features, and its
+    centre error is no larger than the coarse pose's."""
+    q, camera = scene.queries[0], intrinsics[scene.queries[0].name]
+    coarse = localizer.localize(q, LocalizeParams(coarse_image_size=320, refine_megapixels=0),
+                                camera)  # fmt: skip
+    fine = localizer.localize(q, LocalizeParams(coarse_image_size=320), camera)
+    assert coarse.localized and fine.localized and len(fine.passes) == 1
+    assert coarse.refinement == {} and "refinement" in fine.timings
+    done = fine.refinement
+    assert done["crops"] > 0 and done["octave"] == 0  # 640 px: twice the pass's 320 px
+    assert done["inliers"] == fine.num_inliers > coarse.num_inliers
+    assert done["full_resolution_inliers"] > fine.num_inliers / 2
+    known = {tuple(xy) for xy in np.round(coarse.inlier_xy, 3)}
+    new = [tuple(xy) not in known for xy in np.round(fine.inlier_xy, 3)]
+    assert sum(new) == done["full_resolution_inliers"], done  # the rest: coarse inliers
+    assert json.loads(json.dumps(fine.to_json()))["refinement"] == done
+    truth = scene.gt_pose(q.name)
+    error = pose_errors(fine.cam_from_world, truth)[0]
+    assert error <= pose_errors(coarse.cam_from_world, truth)[0]
 
 
 def test_escalation_when_the_coarse_pass_fails(scene, localizer, intrinsics):

@@ -63,9 +63,10 @@ def crop_windows(xy: np.ndarray, width: int, height: int, count: int) -> np.ndar
         return np.zeros((0, 4), np.int64)
     cols = max(1, round(math.sqrt(count * width / height)))
     rows = max(1, count // cols)
-    col = np.clip((xy[:, 0] * cols / width).astype(np.int64), 0, cols - 1)
-    row = np.clip((xy[:, 1] * rows / height).astype(np.int64), 0, rows - 1)
     cell = np.floor(xy / CROP).astype(np.int64)
+    centre = (cell + 0.5) * CROP  # a cell's region: its centre's
+    col = np.clip((centre[:, 0] * cols / width).astype(np.int64), 0, cols - 1)
+    row = np.clip((centre[:, 1] * rows / height).astype(np.int64), 0, rows - 1)
     keys, inverse, counts = np.unique(np.c_[row * cols + col, cell], axis=0, return_inverse=True,
                                       return_counts=True)  # fmt: skip
     inverse = inverse.ravel()
