@@ -27,7 +27,10 @@ log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parents[2]
 SCENES = Path(os.environ.get("CWLOC_BENCH_SCENES", REPO / ".cache" / "scenes"))
 BENCH_CACHE = Path(os.environ.get("CWLOC_BENCH_CACHE", REPO / ".cache" / "bench"))
-SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "images"
+# the shared data sets beside the repository (or beside the folder of its worktrees)
+_SHARED = [p / "shared" / "datasets" for p in REPO.parents]
+DATASETS = next((d for d in _SHARED if d.is_dir()), _SHARED[0])
+SACRE_COEUR = DATASETS / "sacre_coeur" / "images"
 
 #: The test suite's fixture scene (tests/conftest.py): 36 images, ~91k views, 6 queries.
 FIXTURE = SceneSpec()

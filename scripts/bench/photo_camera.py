@@ -18,15 +18,12 @@ from cwloc.localizer import Localizer
 from cwloc.model.camera import pose_errors
 from cwloc.params import IndexParams, LocalizeParams
 
-from .data import BENCH_CACHE, REPO
+from .data import BENCH_CACHE, DATASETS
 from .eval import Outcome, Query, summarize
 from .tables import fmt, table
 
 log = logging.getLogger(__name__)
 
-# the shared data sets beside the repository (or beside the folder of its worktrees)
-_SHARED = [p / "shared" / "datasets" for p in REPO.parents]
-DATASETS = next((d for d in _SHARED if d.is_dir()), _SHARED[0])
 REAL_SETS = ("sacre_coeur", "sceaux_castle")  # ~1 MP Internet photos; 6 MP, one camera
 # photos per set in a full run (today's single pass costs ~10-20 s CPU per 6 MP photo)
 SUBSET = {"sacre_coeur": 10, "sceaux_castle": 6}
