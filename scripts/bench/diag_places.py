@@ -71,14 +71,14 @@ def _row(h, fitted: dict, truth_places) -> str:
 
 
 def diagnose(
-    seed: int, method: str, seen: dict, summary: collections.Counter, verbose: bool
+    seed: int, method: str, kind: str, seen: dict, summary: collections.Counter, verbose: bool
 ) -> None:
     scene = street_scene(replace(BENCH_STREET, seed=seed), SCENES)
     loc = Localizer.open(scene.root, cache_dir=INDEX_CACHE)
     intr = read_intrinsics_file(scene.intrinsics_file)
     params = LocalizeParams(method=method)
     for p in scene.photos:
-        if p.kind != "context":
+        if p.kind != kind:
             continue
         seen["fitted"].clear()
         seen.pop("verdict", None)
@@ -116,6 +116,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--methods", nargs="+", default=["cw", "global"])
+    ap.add_argument("--kind", choices=("context", "no_context"), default="context")
     ap.add_argument("-q", "--quiet", action="store_true", help="the summary only")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -123,7 +124,7 @@ def main() -> None:
     seen = _observe()
     for seed in a.seeds:
         for m in a.methods:
-            diagnose(seed, m, seen, summary, not a.quiet)
+            diagnose(seed, m, a.kind, seen, summary, not a.quiet)
     for k, n in sorted(summary.items()):
         print(f"{k[0]:8s} {k[1]:50s} {n}")
 
