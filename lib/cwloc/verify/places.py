@@ -13,22 +13,24 @@ under the null, a place the photo does not show, their features are as unrelated
 points as any other feature, so the chance model holds). A pose's own inliers agree with
 it by construction and stay left out. A fold whose pose fails (fewer than ``min_inliers``)
 or stands at another place than the method's pose is dropped; with no fold, the method's
-pose on all the matches, its inliers left out (as before). The first fold that reports a
-pose decides; else the first ambiguous verdict.
+pose on all the matches, its inliers left out. The first fold that reports a pose decides;
+else the first ambiguous verdict.
 
-*Decision*, at false-alarm rate α (``verify_alpha``) per photo. Each of the 2HF positive
-tests (H hypotheses of a fold, unique and repeated structure, F ≤ 2 folds) is made at
-α / 2HF: by Bonferroni, the chance that a pose whose support chance explains passes any of
-them, in either fold, is at most α.
+*Decision*, at false-alarm rate α (``verify_alpha``) per photo. Each of the 2H positive
+tests of a fold (H hypotheses; unique and repeated structure) is made at α / 2HF, with
+F = ``FOLD_TESTS`` = 3 whatever was used: the two folds and the all-matches fallback. By
+Bonferroni the chance that a pose whose support chance explains passes any test of any of
+the three is at most α, however the data chose which ran (each test's chance is bounded
+on its own).
 
 - No hypothesis supported beyond chance: ``not_localized`` (a weak or wrong pose).
 - The *decided* place: the one whose unique structure is found beyond chance, the
   strongest by p-value. It is reported when every other supported place is *ruled out*:
-  by its positive evidence, relative (its p-value ≤ α / 2H × the other place's own
+  by its positive evidence, relative (its p-value ≤ α / 2HF × the other place's own
   unique-support p-value: a reused facade's points the model holds at one copy only leak
   unique support to a twin, so the decided place must beat the other's as well as chance),
   or by negative evidence: the unique points the other place predicts are found improbably
-  less often than at the decided place's rate (log10 P ≤ log10 α / 2H,
+  less often than at the decided place's rate (log10 P ≤ log10 α / 2HF,
   ``guided.Support.log10_ruled_out``). A place not ruled out makes the photo
   ``ambiguous``, with every such place a candidate.
 - A place decides only when it finds its own unique points at a rate its repeated points
@@ -67,6 +69,7 @@ from cwloc.verify.guided import (
 )
 from cwloc.verify.pose import PoseEstimate, estimate_pose, refine_pose, reprojection_errors
 
+FOLD_TESTS = 3  # the decisions a photo may run: two held-out folds, the all-matches fallback
 CLAIM_COUNT = 3  # a place claims the features with this many of its inliers and repeated
 # matches in the 3 × 3 cells of side CLAIM_CELL × verify_radius around them (see
 # guided.claim_around)
@@ -350,7 +353,7 @@ def verify_place(
     verdicts = []
     for fold in folds:
         verdicts.append(_decide(index, photo_xy, desc, *fold, camera, estimate_focal, p,
-                                len(folds), (feature, point)))  # fmt: skip
+                                (feature, point)))  # fmt: skip
         if verdicts[-1].status == "localized":
             return verdicts[-1]
     return next((v for v in verdicts if v.status == "ambiguous"), verdicts[0])
@@ -359,10 +362,10 @@ def verify_place(
 def _decide(
     index: LocIndex, photo_xy: np.ndarray, desc: np.ndarray, feature: np.ndarray,
     point: np.ndarray, best: PoseEstimate, camera: Intrinsics, estimate_focal: bool,
-    p: LocalizeParams, folds: int, matched: tuple[np.ndarray, np.ndarray],
+    p: LocalizeParams, matched: tuple[np.ndarray, np.ndarray],
 ) -> Verdict:  # fmt: skip
-    """One fold's decision (module docstring), its tests at α / 2HF (F folds); ``matched``:
-    all the method's (features, points), which a pose fitted to the fold's refines on."""
+    """One fold's decision (module docstring), its tests at α / 2HF; ``matched``: all the
+    method's (features, points), which a pose fitted to the fold's refines on."""
     hyps = hypotheses(index, photo_xy, desc, feature, point, best, camera, estimate_focal, p)
     preds, matches = [], []
     everything = np.arange(len(photo_xy))
@@ -381,7 +384,7 @@ def _decide(
         others = [preds[j].claimed for j in range(len(hyps)) if j != i]
         claimed = np.unique(np.concatenate(others)) if others else np.zeros(0, np.int64)
         h.evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed)
-    level = math.log10(p.verify_alpha / (2 * len(hyps) * folds))  # log10 α / 2HF
+    level = math.log10(p.verify_alpha / (2 * len(hyps) * FOLD_TESTS))  # log10 α / 2HF
     ps = {id(h): (h.evidence.unique.log10_p, h.evidence.repeated.log10_p) for h in hyps}
     supported = [h for h in hyps if min(ps[id(h)]) <= level]
     if not supported:
