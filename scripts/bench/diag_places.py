@@ -77,17 +77,21 @@ def diagnose(
     loc = Localizer.open(scene.root, cache_dir=INDEX_CACHE)
     intr = read_intrinsics_file(scene.intrinsics_file)
     params = LocalizeParams(method=method)
-    for p in scene.photos:
+    for p in scene.photos + scene.negatives:
         if p.kind != kind:
             continue
         seen["fitted"].clear()
         seen.pop("verdict", None)
         res = loc.localize(scene.path(p), params, intr[p.name])
-        truth = [_mat(t) for t in p.places] or [_mat(p.pose)]
+        truth = [_mat(t) for t in p.places] or ([_mat(p.pose)] if kind != "negative" else [])
         if res.status == "localized":
-            summary[
-                (method, "correct" if _right(res.cam_from_world, _mat(p.pose)) else "WRONG")
-            ] += 1
+            right = kind != "negative" and _right(res.cam_from_world, _mat(p.pose))
+            summary[(method, "correct" if right else "WRONG")] += 1
+            if verbose and not right:
+                v = seen["verdict"]
+                print(f"seed {seed} {method} {p.name} ({kind}): WRONG, level {v.level:.1f}")
+                for h in v.candidates + v.rejected:
+                    print(_row(h, seen["fitted"], truth))
             continue
         v = seen.get("verdict")
         if v is None or res.status == "not_localized":
@@ -116,7 +120,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--methods", nargs="+", default=["cw", "global"])
-    ap.add_argument("--kind", choices=("context", "no_context"), default="context")
+    ap.add_argument("--kind", choices=("context", "no_context", "negative"), default="context")
     ap.add_argument("-q", "--quiet", action="store_true", help="the summary only")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)

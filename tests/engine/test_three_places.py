@@ -51,11 +51,9 @@ def test_the_facade_alone_is_ambiguous_with_all_three_places(three, method):
 
 
 @pytest.mark.xfail(
-    reason="measured on this scene with the held-out verification (2026-12-16): the context "
-    "photos of places 0 and 2 come back ambiguous (true place among the candidates): the "
-    "32-image model predicts 19 and 5 unique points in their frames; 6 and 1 are found "
-    "(log10 p -3.8 and -0.8 against the level -5.3), too few for the decision at its "
-    "false-alarm rate; place 1's photo is localized (21 of 80, log10 p -14.8)",
+    reason="measured on this scene: the context photos of places 0 and 2 come back ambiguous "
+    "(true place among the candidates): the 32-image model holds 20 and 4 unique points in "
+    "their frames, too few for the decision at its false-alarm rate (issue 11 report)",
     strict=False,
 )
 def test_a_context_photo_at_each_place_is_localized_there(three):

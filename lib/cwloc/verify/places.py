@@ -5,32 +5,18 @@ the matches it leaves out; and one pose per place where the look-alikes of its i
 repeated structure stand (:func:`look_alike_places`). Each is verified by guided matching
 (``guided.py``): support on unique and on repeated structure, against what chance gives.
 
-*Held-out verification* (as ``clip/track.py`` does for clips): the matched photo features
-are split at random in two halves; in each *fold* the hypotheses are fitted to one half's
-matches only (RANSAC, rival and look-alikes), and the other half's matches, which the fit
-never saw, count as evidence like any predicted point (the guided matching re-finds them;
-under the null, a place the photo does not show, their features are as unrelated to its
-points as any other feature, so the chance model holds). A pose's own inliers agree with
-it by construction and stay left out. A fold whose pose fails (fewer than ``min_inliers``)
-or stands at another place than the method's pose is dropped; with no fold, the method's
-pose on all the matches, its inliers left out. The first fold that reports a pose decides;
-else the first ambiguous verdict.
-
 *Decision*, at false-alarm rate α (``verify_alpha``) per photo. Each of the 2H positive
-tests of a fold (H hypotheses; unique and repeated structure) is made at α / 2HF, with
-F = ``FOLD_TESTS`` = 3 whatever was used: the two folds and the all-matches fallback. By
-Bonferroni the chance that a pose whose support chance explains passes any test of any of
-the three is at most α, however the data chose which ran (each test's chance is bounded
-on its own).
+tests (H hypotheses; unique and repeated structure) is made at α / 2H: by Bonferroni, the
+chance that a pose whose support chance explains passes any of them is at most α.
 
 - No hypothesis supported beyond chance: ``not_localized`` (a weak or wrong pose).
 - The *decided* place: the one whose unique structure is found beyond chance, the
   strongest by p-value. It is reported when every other supported place is *ruled out*:
-  by its positive evidence, relative (its p-value ≤ α / 2HF × the other place's own
+  by its positive evidence, relative (its p-value ≤ α / 2H × the other place's own
   unique-support p-value: a reused facade's points the model holds at one copy only leak
   unique support to a twin, so the decided place must beat the other's as well as chance),
   or by negative evidence: the unique points the other place predicts are found improbably
-  less often than at the decided place's rate (log10 P ≤ log10 α / 2HF,
+  less often than at the decided place's rate (log10 P ≤ log10 α / 2H,
   ``guided.Support.log10_ruled_out``). A place not ruled out makes the photo
   ``ambiguous``, with every such place a candidate.
 - A place decides only when it finds its own unique points at a rate its repeated points
@@ -39,8 +25,11 @@ on its own).
   surroundings it predicts, and a few unflagged points of the facade can still carry its
   unique-support p-value past the level.
 - No unique support anywhere: ``ambiguous``, the candidates every place whose repeated
-  structure is found beyond chance and not ruled out (at the rate the best place's
-  repeated points are found).
+  structure is found beyond chance and not ruled out (its unique points at
+  ``UNIQUE_RATE_SHARE`` × the rate the best place's repeated points are found: the share
+  ``explains_its_unique`` allows a true place; at the full rate the true place was ruled
+  out in 9 ambiguous context photos, cw 6 and global 3, on seeds 0-4:
+  ``scripts/bench/diag_places.py``).
 
 The unique points' flag (``LocIndex.point_repeated``) misses some reused structure (a
 point whose twin the model lacks), so unique support alone cannot decide between twins:
@@ -69,7 +58,6 @@ from cwloc.verify.guided import (
 )
 from cwloc.verify.pose import PoseEstimate, estimate_pose, refine_pose, reprojection_errors
 
-FOLD_TESTS = 3  # the decisions a photo may run: two held-out folds, the all-matches fallback
 CLAIM_COUNT = 3  # a place claims the features with this many of its inliers and repeated
 # matches in the 3 × 3 cells of side CLAIM_CELL × verify_radius around them (see
 # guided.claim_around)
@@ -141,10 +129,10 @@ class Verdict:
 
     status: str  # localized | ambiguous | not_localized
     candidates: list[Candidate]
-    margin: float = 0.0  # decades by which the deciding p-value passed α / 2HF (inf: p = 0)
+    margin: float = 0.0  # decades by which the deciding p-value passed α / 2H (inf: p = 0)
     rejected: list[Candidate] = field(default_factory=list)  # hypotheses ruled out
     reason: str = ""
-    level: float = 0.0  # log10 α / 2HF, the level every p-value was tested at
+    level: float = 0.0  # log10 α / 2H, the level every p-value was tested at
 
 
 def find_rival(
@@ -289,18 +277,17 @@ def hypotheses(
 
 
 def refine_on_guided(
-    h: Candidate, matched: tuple[np.ndarray, np.ndarray], points: np.ndarray,
-    features: np.ndarray, photo_xy: np.ndarray, index: LocIndex, p: LocalizeParams,
+    h: Candidate, points: np.ndarray, features: np.ndarray, photo_xy: np.ndarray,
+    index: LocIndex, p: LocalizeParams,
 ) -> None:  # fmt: skip
-    """Refine a kept place's pose on its ``matched`` (features, points) (a fold's pose: all
-    the method's matches, both halves) and its guided matches (``points`` matched to
-    ``features``): the guided matching finds several times the matches a method's budget
-    (N_B) leaves, all predicted by the pose, so the pose it reports is fitted to the whole
-    view of the place. Matches whose feature the guided matching matched again are
-    replaced."""
-    keep = ~np.isin(matched[0], features)
-    feature = np.r_[matched[0][keep], features]
-    point = np.r_[matched[1][keep], points]
+    """Refine a kept place's pose on its matches and its guided matches (``points`` matched
+    to ``features``): the guided matching finds several times the matches a method's
+    budget (N_B) leaves, all predicted by the pose, so the pose it reports is fitted to
+    the whole view of the place. Its matches whose feature the guided matching matched
+    again are replaced."""
+    keep = ~np.isin(h.feature, features)
+    feature = np.r_[h.feature[keep], features]
+    point = np.r_[h.point[keep], points]
     pose = refine_pose(h.pose, photo_xy[feature], index.model.xyz[point], p)
     if pose is not h.pose:
         h.pose, h.feature, h.point = pose, feature, point
@@ -315,31 +302,6 @@ def explains_its_unique(h: Candidate) -> bool:
     return u.log10_ruled_out(UNIQUE_RATE_SHARE * r.rate) > SELF_LEVEL
 
 
-def held_out_folds(
-    index: LocIndex, photo_xy: np.ndarray, feature: np.ndarray, point: np.ndarray,
-    best: PoseEstimate, camera: Intrinsics, estimate_focal: bool, p: LocalizeParams,
-) -> list[tuple[np.ndarray, np.ndarray, PoseEstimate]]:  # fmt: skip
-    """The folds of the held-out verification: (features, points, best pose) the
-    hypotheses are fitted to. The matched photo features split at random in two halves
-    (seeded by ``p.seed``); each half's matches and the pose RANSAC fits to them, so the
-    other half's matches are evidence that fit never saw (module docstring). A half whose
-    pose fails (fewer than ``min_inliers``) or stands at another place than ``best`` is no
-    fold; with no fold, all the matches and ``best`` (its own inliers left out)."""
-    matched, inverse = np.unique(feature, return_inverse=True)
-    half = (np.random.default_rng(p.seed).random(len(matched)) < 0.5)[inverse.ravel()]
-    folds = []
-    for fit in (half, ~half):
-        xy, xyz = photo_xy[feature[fit]], index.model.xyz[point[fit]]
-        pose = estimate_pose(xy, xyz, camera, estimate_focal, p)
-        if pose is None or pose.num_inliers < p.min_inliers:
-            continue
-        gap = np.linalg.norm(projection_center(pose.cam_from_world)
-                             - projection_center(best.cam_from_world))  # fmt: skip
-        if gap <= index.place_radius:
-            folds.append((feature[fit], point[fit], pose))
-    return folds or [(feature, point, best)]
-
-
 def verify_place(
     index: LocIndex, photo_xy: np.ndarray, desc: np.ndarray, feature: np.ndarray,
     point: np.ndarray, best: PoseEstimate, camera: Intrinsics, estimate_focal: bool,
@@ -349,23 +311,6 @@ def verify_place(
     if p.place_check == "off":
         first = Candidate(best, feature, point, ~index.point_repeated, verdict="reported")
         return Verdict("localized", [first])
-    folds = held_out_folds(index, photo_xy, feature, point, best, camera, estimate_focal, p)
-    verdicts = []
-    for fold in folds:
-        verdicts.append(_decide(index, photo_xy, desc, *fold, camera, estimate_focal, p,
-                                (feature, point)))  # fmt: skip
-        if verdicts[-1].status == "localized":
-            return verdicts[-1]
-    return next((v for v in verdicts if v.status == "ambiguous"), verdicts[0])
-
-
-def _decide(
-    index: LocIndex, photo_xy: np.ndarray, desc: np.ndarray, feature: np.ndarray,
-    point: np.ndarray, best: PoseEstimate, camera: Intrinsics, estimate_focal: bool,
-    p: LocalizeParams, matched: tuple[np.ndarray, np.ndarray],
-) -> Verdict:  # fmt: skip
-    """One fold's decision (module docstring), its tests at α / 2HF; ``matched``: all the
-    method's (features, points), which a pose fitted to the fold's refines on."""
     hyps = hypotheses(index, photo_xy, desc, feature, point, best, camera, estimate_focal, p)
     preds, matches = [], []
     everything = np.arange(len(photo_xy))
@@ -384,7 +329,7 @@ def _decide(
         others = [preds[j].claimed for j in range(len(hyps)) if j != i]
         claimed = np.unique(np.concatenate(others)) if others else np.zeros(0, np.int64)
         h.evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed)
-    level = math.log10(p.verify_alpha / (2 * len(hyps) * FOLD_TESTS))  # log10 α / 2HF
+    level = math.log10(p.verify_alpha / (2 * len(hyps)))  # log10 α / 2H
     ps = {id(h): (h.evidence.unique.log10_p, h.evidence.repeated.log10_p) for h in hyps}
     supported = [h for h in hyps if min(ps[id(h)]) <= level]
     if not supported:
@@ -400,7 +345,9 @@ def _decide(
     kind = 0 if decided else 1  # unique, else repeated structure
     top = min(decided or supported, key=lambda h: ps[id(h)][kind])
     ev = top.evidence
-    rate = ev.unique.rate if decided else ev.repeated.rate
+    # the rate the other places' unique points are held to: the decided place's, else the
+    # share of the best place's repeated rate a true place's unique points reach at least
+    rate = ev.unique.rate if decided else UNIQUE_RATE_SHARE * ev.repeated.rate
     kept, rejected = [top], []
     for h in hyps:
         if h is top:
@@ -420,8 +367,7 @@ def _decide(
     margin = level - ps[id(top)][kind]
     for h in kept:
         i = hyps.index(h)
-        own = matched if h.feature is feature else (h.feature, h.point)
-        refine_on_guided(h, own, preds[i].points[matches[i].found],
+        refine_on_guided(h, preds[i].points[matches[i].found],
                          matches[i].feature[matches[i].found], photo_xy, index, p)  # fmt: skip
     if ambiguous:  # the pose fitted to the most inliers first: the one the sanity check sees
         kept.sort(key=lambda h: -h.num_inliers)
