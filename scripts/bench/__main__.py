@@ -201,8 +201,10 @@ class Report:
         return "\n".join(parts)
 
 
-ORDER = (
+ORDER = (  # the realistic family's tables first (the headline, issue 11), then the poster scenes'
     "targets",
+    "realistic",
+    "lookalike",
     "main",
     "cost_table",
     "index_cost",
@@ -214,15 +216,14 @@ ORDER = (
     "li_p2f",
     "cheng_vfgf",
     "real",
-    "realistic",
-    "lookalike",
     "clip",
     "methods_",
 )
 
 
 def _priority(key: str, main: str | None) -> int:
-    """Markdown order: targets, the main scene's methods, cost, the papers' tables, peers …"""
+    """Markdown order: targets, the realistic streets, the main scene's methods, cost, the
+    papers' tables, peers …"""
     if main and key == f"methods_{main}":
         return ORDER.index("main")
     return next((i for i, k in enumerate(ORDER) if key.startswith(k)), len(ORDER))
