@@ -90,6 +90,11 @@ class Localizer:
         """SIFT of ``gray`` (options of ``extract_gray``), in the extraction process if any."""
         return (self._extraction.extract if self._extraction else extract_gray)(gray, *options)
 
+    def cpu_time(self) -> float:
+        """CPU seconds of this process and of its extraction process's SIFT (a child's time
+        is not in ``time.process_time``)."""
+        return time.process_time() + (self._extraction.cpu_seconds if self._extraction else 0.0)
+
     @property
     def model(self):
         return self.index.model
@@ -163,14 +168,14 @@ class Localizer:
     def _refine(self, photo: Photo, params: LocalizeParams, result: LocalizationResult) -> None:
         """The coarse pass's pose refined on full-resolution SIFT (photo/refine.py); kept as
         it was when the refinement finds too few matches or the sanity checks object."""
-        extract = self._extraction.extract if self._extraction else extract_gray
         coarse = PoseEstimate(result.cam_from_world, result.intrinsics,
                               np.ones(result.num_inliers, bool),
                               result.focal_source == "estimated")  # fmt: skip
         ids = np.searchsorted(self.model.point_ids, result.inlier_point_ids)
         pose, points, xy, record = refine_at_full_resolution(
-            self.index, photo, coarse, result.image_size, ids, result.inlier_xy, params, extract
-        )
+            self.index, photo, coarse, result.image_size, ids, result.inlier_xy, params,
+            self.extract, self.cpu_time,
+        )  # fmt: skip
         result.timings["refinement"] = record.seconds
         if pose is not None and implausible_pose(self.index, pose.cam_from_world, points, xy,
                                                  params.min_inliers):  # fmt: skip
@@ -191,15 +196,14 @@ class Localizer:
 
     def _pass(self, photo, sift, camera, source, params, attempt, pool, progress, cancel, hooks):
         """One SIFT pass and the localization from its features (and the pool's matches)."""
-        extract = self._extraction.extract if self._extraction else extract_gray
         device = sift_device(params.sift_device, sift.max_features, sift.first_octave)
         record = PassRecord(0, sift.first_octave, sift.max_features, 1, device)
-        record.start()
+        record.start(self.cpu_time)
         report(progress, f"SIFT at {sift.max_image_size} px", 0.1)
         t = time.perf_counter()
 
         def hooked(gray: np.ndarray, *options) -> Features:
-            return hooks.features(gray, options, lambda: extract(gray, *options))
+            return hooks.features(gray, options, lambda: self.extract(gray, *options))
 
         feats, record.reduction = extract_pass(photo, sift, params.sift_device, hooked)
         record.sift_seconds = time.perf_counter() - t
@@ -208,7 +212,7 @@ class Localizer:
         record.features = len(feats.xy)
         attempt.timings["features"] = record.sift_seconds
         self._localize(feats, camera, source, params, attempt, pool, progress, cancel, hooks)
-        record.stop()
+        record.stop(self.cpu_time)
         record.status, record.num_inliers = attempt.status, attempt.num_inliers
         log.info("%s: pass at %d px, first octave %d: %d features, %s in %.2f s",
                  photo.path.name, record.image_size, sift.first_octave, record.features,

@@ -1,10 +1,12 @@
-"""SIFT in a child process gives the in-process features and leaves the GIL to other threads."""
+"""SIFT in a child process gives the in-process features, leaves the GIL to other threads, and
+its CPU time is counted in the pass records."""
 
 import threading
 import time
 
 import numpy as np
 
+from cwloc.localizer import Localizer
 from cwloc.photo.extract_process import ExtractionProcess
 from cwloc.photo.read import extract_gray, read_photo
 
@@ -20,6 +22,22 @@ def test_child_process_features_equal_in_process(scene):
     ref = extract_gray(photo.gray, 4096, -1, 3200)
     assert np.array_equal(got.xy, ref.xy) and np.array_equal(got.descriptors, ref.descriptors)
     assert len(again.xy) > 100
+    assert proc.cpu_seconds > 0  # the child reports the CPU time its two extractions took
+
+
+def test_pass_cpu_time_counts_the_extraction_process(scene, intrinsics):
+    """With SIFT in the child process (Blender's default), a pass's ``cpu_seconds`` holds the
+    child's SIFT time too: at least what the child spent (``time.process_time`` alone sees
+    only this process, which waits on a pipe meanwhile)."""
+    loc = Localizer.open(scene.root, isolate_extraction=True)
+    try:
+        q = scene.queries[0]
+        result = loc.localize(q, intrinsics=intrinsics[q.name])
+        child = loc._extraction.cpu_seconds
+    finally:
+        loc.close()
+    assert result.localized and len(result.passes) == 1 and child > 0
+    assert result.passes[0]["cpu_seconds"] >= child
 
 
 def test_main_thread_keeps_running_during_extraction(scene):

@@ -14,6 +14,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 
@@ -24,11 +25,13 @@ log = logging.getLogger(__name__)
 
 
 class ExtractionProcess:
-    """A lazily started child process; thread-safe, restarted if it dies."""
+    """A lazily started child process; thread-safe, restarted if it dies. ``cpu_seconds``
+    sums the child's CPU time spent extracting (which this process's clock does not see)."""
 
     def __init__(self) -> None:
         self._proc: subprocess.Popen | None = None
         self._lock = threading.Lock()
+        self.cpu_seconds = 0.0
 
     def _start(self) -> subprocess.Popen:
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
@@ -57,6 +60,7 @@ class ExtractionProcess:
                 n = reply["n"]
                 xy = np.frombuffer(_read(self._proc.stdout, n * 16), np.float64).reshape(n, 2)
                 desc = np.frombuffer(_read(self._proc.stdout, n * 128), np.uint8).reshape(n, 128)
+                self.cpu_seconds += float(reply["cpu"])
             except (OSError, ValueError, KeyError) as err:
                 self.close_locked()
                 raise CwlocError(f"feature extraction process failed ({err})") from None
@@ -88,9 +92,11 @@ def main() -> None:
     for line in iter(stdin.readline, b""):
         h = json.loads(line)
         gray = np.frombuffer(_read(stdin, h["h"] * h["w"]), np.uint8).reshape(h["h"], h["w"])
+        cpu = time.process_time()
         feats = extract_gray(gray, h["max_features"], h["first_octave"], h["max_image_size"],
                              h["device"])  # fmt: skip
-        stdout.write(json.dumps({"n": len(feats.xy)}).encode() + b"\n")
+        reply = {"n": len(feats.xy), "cpu": time.process_time() - cpu}
+        stdout.write(json.dumps(reply).encode() + b"\n")
         stdout.write(np.ascontiguousarray(feats.xy, np.float64).tobytes())
         stdout.write(np.ascontiguousarray(feats.descriptors, np.uint8).tobytes())
         stdout.flush()

@@ -106,12 +106,13 @@ class PassRecord:
     num_inliers: int = 0
     _start: tuple[float, float] = (0.0, 0.0)
 
-    def start(self) -> None:
-        self._start = (time.perf_counter(), time.process_time())
+    def start(self, cpu_time=time.process_time) -> None:
+        """``cpu_time``: the CPU clock (``Localizer.cpu_time`` counts the extraction process)."""
+        self._start = (time.perf_counter(), cpu_time())
 
-    def stop(self) -> None:
+    def stop(self, cpu_time=time.process_time) -> None:
         self.seconds = time.perf_counter() - self._start[0]
-        self.cpu_seconds = time.process_time() - self._start[1]
+        self.cpu_seconds = cpu_time() - self._start[1]
 
     def to_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}

@@ -110,13 +110,15 @@ def crop_features(
 def refine_at_full_resolution(
     index: LocIndex, photo: Photo, pose: PoseEstimate, image_size: int,
     inlier_points: np.ndarray, inlier_xy: np.ndarray, p: LocalizeParams, extract,
+    cpu_time=time.process_time,
 ) -> tuple[PoseEstimate | None, np.ndarray, np.ndarray, Refinement]:  # fmt: skip
     """(refined pose, the model points of its inliers, their features' xy, what was done)
     for a pose accepted from a pass at ``image_size`` px with these inliers. It is refined
     on the guided matches in the crops and the inliers whose point they did not match again;
     None when it is kept as it was (too few of those within ``p.max_error``, or the refined
-    pose has fewer inliers than the pose had)."""
-    start = time.perf_counter(), time.process_time()
+    pose has fewer inliers than the pose had). ``cpu_time``: the CPU clock of its record
+    (``Localizer.cpu_time`` counts the extraction process's SIFT)."""
+    start = time.perf_counter(), cpu_time()
     record = Refinement(octave=crop_octave(max(photo.width, photo.height), image_size,
                                            p.first_octave))  # fmt: skip
     count = int(p.refine_megapixels * 1e6 / (CROP * CROP * 4.0**-record.octave))
@@ -156,5 +158,5 @@ def refine_at_full_resolution(
             record.full_resolution_inliers = int(refined.inlier_mask[: record.matches].sum())
             points, xy = points[refined.inlier_mask], xy[refined.inlier_mask]
     record.seconds = time.perf_counter() - start[0]
-    record.cpu_seconds = time.process_time() - start[1]
+    record.cpu_seconds = cpu_time() - start[1]
     return refined, points, xy, record
