@@ -20,6 +20,7 @@ from cwloc.model.camera import Intrinsics
 from cwloc.model.reader import ModelPaths, SfmModel, load_model
 from cwloc.params import IndexParams
 from cwloc.progress import CancelToken, ProgressFn, Stages, check
+from cwloc.verify.sanity import model_bounds
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +96,12 @@ class LocIndex:
     def camera_centers(self) -> np.ndarray:
         """(I, 3) centres of the model's cameras."""
         return self.model.centers()
+
+    @functools.cached_property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The model's robust box (``sanity.model_bounds``), once: a percentile over up to
+        100k points cost 4 ms per photo on the 1M-view scene."""
+        return model_bounds(self.model.xyz, self.camera_centers)
 
     @functools.cached_property
     def camera_axes(self) -> np.ndarray:

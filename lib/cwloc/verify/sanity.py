@@ -40,7 +40,7 @@ def implausible_pose(
     if (depth <= 0).any():
         return f"{int((depth <= 0).sum())} inliers lie behind the estimated camera"
     centre = projection_center(cam_from_world)
-    lo, hi = model_bounds(model.xyz, model.centers())
+    lo, hi = index.bounds
     diagonal = float(np.linalg.norm(hi - lo))
     outside = float(np.linalg.norm(centre - np.clip(centre, lo, hi)))
     if outside > MAX_DISTANCE_FACTOR * diagonal:
