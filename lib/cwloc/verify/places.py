@@ -56,7 +56,13 @@ from cwloc.verify.guided import (
     measure_chance,
     predict,
 )
-from cwloc.verify.pose import PoseEstimate, estimate_pose, refine_pose, reprojection_errors
+from cwloc.verify.pose import (
+    MIN_INLIER_RATIO,
+    PoseEstimate,
+    estimate_pose,
+    refine_pose,
+    reprojection_errors,
+)
 
 CLAIM_COUNT = 3  # a place claims the features with this many of its inliers and repeated
 # matches in the 3 × 3 cells of side CLAIM_CELL × verify_radius around them (see
@@ -146,7 +152,7 @@ def find_rival(
     keep = ~best.inlier_mask
     if keep.sum() < p.min_inliers:
         return None
-    ratio = max(0.01, p.min_inliers / keep.sum())
+    ratio = max(MIN_INLIER_RATIO, p.min_inliers / keep.sum())
     pose = estimate_pose(xy[keep], xyz[keep], camera, estimate_focal, p, ratio)
     if pose is None or pose.num_inliers < p.min_inliers:
         return None

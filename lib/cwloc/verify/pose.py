@@ -11,6 +11,8 @@ import pycolmap
 from cwloc.model.camera import MAX_FOCAL_FACTOR, MIN_FOCAL_FACTOR, Intrinsics
 from cwloc.params import LocalizeParams
 
+MIN_INLIER_RATIO = 0.01  # the inlier ratio RANSAC's trial count is bounded for by default
+
 
 @dataclass
 class PoseEstimate:
@@ -37,7 +39,7 @@ def estimate_pose(
     intrinsics: Intrinsics,
     estimate_focal: bool,
     p: LocalizeParams,
-    min_inlier_ratio: float = 0.01,
+    min_inlier_ratio: float = MIN_INLIER_RATIO,
 ) -> PoseEstimate | None:
     """None when RANSAC finds no model or the focal is outside the sane range. RANSAC at
     ``p.max_error`` px, seeded by ``p.seed``, its trials bounded by those that find a model
