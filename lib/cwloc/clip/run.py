@@ -310,16 +310,18 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
             p: LocalizeParams) -> None:  # fmt: skip
     """Smooth the path, set every frame's status, final pose and reprojection errors.
 
-    The smoother may move a localized frame's pose only within that pose's own confidence
-    region: the smoothed pose is kept when its sum of squared reprojection errors on the
-    frame's inliers exceeds the frame's own by at most σ² χ²₆(0.99) (σ² the frame's residual
-    variance; under Gaussian pixel noise the true pose passes 99 % of the time), else the
-    frame keeps its own pose (the fit lags behind real motion there). A frame is an outlier
-    (``interpolated``, the fit between its neighbours) only when the smoother gave it no
-    weight, the fit is outside its confidence region, and the clip's speed bound
-    (``max_speed``, ``max_turn``) forbids its pose from every posed neighbour's or reaching
-    it from them needs more than ``max_accel``: a jump to a twin or off the path and back,
-    not a fast move."""
+    The smoother may move a localized frame's centre only within that frame's own
+    confidence region, per direction: {c : (c − ĉ)ᵀ Λ (c − ĉ) ≤ χ²₃(0.99)}, ĉ the centre's
+    least-squares estimate from the frame's inliers and Λ its information
+    (``centre_estimate``), deflated by the clip's residual scale (``_residual_scale``). The
+    frame takes the point of that region nearest the smoothed centre (the smoothed centre
+    itself when inside; a view down a street moves freely along the height or depth its
+    points hardly fix, not across what they fix), its rotation re-solved there on its
+    inliers. A frame is an outlier (``interpolated``, the fit between its neighbours) only
+    when the smoother gave it no weight, the fit is outside its confidence region, and,
+    even moved within that region, the clip's speed bound (``max_speed``, ``max_turn``)
+    forbids its pose from every posed neighbour's or reaching it from them needs more than
+    ``max_accel``: a jump to a twin or off the path and back, not a fast move."""
     if len(frames) == 0:
         return
     posed = np.array([f.raw.localized for f in frames], bool)
@@ -330,6 +332,15 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
     centre = np.array([projection_center(m) for m in poses])
     path = smooth_path(times, rot, centre, posed, cp.smooth_window)
     idx = np.flatnonzero(posed)
+    estimates: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for k in idx:
+        r = frames[k].raw
+        if len(r.inlier_xy) and r.inlier_xyz.shape == (len(r.inlier_xy), 3):
+            est = centre_estimate(r.cam_from_world, camera or r.intrinsics, r.inlier_xy,
+                                  r.inlier_xyz)  # fmt: skip
+            if est is not None:
+                estimates[int(k)] = est
+    scale = _residual_scale(path, estimates) if cp.smooth_window else 1.0
     own_focal = [k for k in idx if frames[k].raw.intrinsics is not None]
     for k, f in enumerate(frames):
         if path.fitted[k]:
@@ -345,18 +356,40 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
         own = len(r.inlier_xy) and r.inlier_xyz.shape == (len(r.inlier_xy), 3)
         if own:
             f.reprojection_before = _mean_error(r.cam_from_world, intr, r)
-        at = None
-        if f.cam_from_world is not None and own:
-            at = _at_centre(path.center[k], path.rotation[k], intr, r)
-        f.outlier = bool(path.outlier[k]) and at is None and _implausible(k, idx, times, poses, cp)
+        at, inside = r.cam_from_world, False
+        if f.cam_from_world is not None and k in estimates:
+            est, info = estimates[k]
+            target = path.center[k]
+            c = nearest_in_region(target, est, info / scale)
+            inside = c is target
+            at = _at_centre(c, path.rotation[k], intr, r)
+        moved = [*poses[:k], at, *poses[k + 1 :]]  # its pose as near the fit as it allows
+        f.outlier = bool(path.outlier[k]) and not inside and _implausible(k, idx, times, moved, cp)
         if f.outlier:
             f.status = "interpolated"
             f.intrinsics = camera or _focal_at(k, frames, times, [j for j in own_focal if j != k])
         else:
             f.status = "localized"
-            f.cam_from_world = r.cam_from_world if at is None else at
+            f.cam_from_world = at
         if own and f.cam_from_world is not None:
             f.reprojection_after = _mean_error(f.cam_from_world, intr, r)
+
+
+def _residual_scale(path, estimates: dict[int, tuple[np.ndarray, np.ndarray]]) -> float:
+    """How much the frames' centres scatter about the smoothed path beyond what their
+    information allows: the median of (c̃ − ĉ)ᵀ Λ (c̃ − ĉ) / (1 − h) over the frames (c̃ the
+    smoothed centre, h the frame's leverage in it: the residual's variance shrinks by
+    1 − h), against χ²₃'s median; at least 1. The pixel residuals miss the model points'
+    own errors, which consecutive frames share, so the information from them alone
+    overstates how well a centre is fixed (on the clips of seeds 0–2 the true centre's
+    median (c − ĉ)ᵀ Λ (c − ĉ) is 2.3–7.4, against χ²₃'s 2.37)."""
+    if not estimates:
+        return 1.0
+    d2 = []
+    for k, (est, info) in estimates.items():
+        e = path.center[k] - est
+        d2.append(float(e @ info @ e) / max(1.0 - path.leverage[k], MIN_RESIDUAL_SHARE))
+    return max(1.0, float(np.median(d2)) / CHI2_3_MEDIAN)
 
 
 def _focal_at(k: int, frames: list[FrameResult], times: np.ndarray, own: list[int]):
@@ -371,47 +404,90 @@ def _focal_at(k: int, frames: list[FrameResult], times: np.ndarray, own: list[in
 
 
 CHI2_3_99 = 11.34  # the 99 % quantile of χ² with 3 degrees of freedom (a centre's)
+CHI2_3_MEDIAN = 2.366  # the median of χ² with 3 degrees of freedom
+MIN_RESIDUAL_SHARE = 0.1  # 1 − h at least this (a frame that is its own fit: no residual)
+ROTATION_ITERATIONS = 5
+STEP = 1e-6  # radians and model units: the numerical Jacobians' step
+GAUSS_NEWTON_ITERATIONS = 3
 
 
-def _at_centre(centre: np.ndarray, rotation: np.ndarray, intr: Intrinsics,
-               r: LocalizationResult) -> np.ndarray | None:  # fmt: skip
-    """The frame's pose with its centre at the smoothed ``centre`` and its rotation re-solved
-    there on its inliers (Gauss-Newton from ``rotation``), when that centre is within the
-    99 % confidence region of the frame's own centre: the rise of the inliers' squared
-    reprojection errors over the frame's own pose's at most σ² χ²₃(0.99) (σ² the frame's
-    residual variance; the profile likelihood of the centre). Else None."""
-    xy, xyz = r.inlier_xy, r.inlier_xyz
+def _projector(intr: Intrinsics, xy: np.ndarray, xyz: np.ndarray):
+    """The inliers' reprojection residuals (2n,) of a camera (rotation R world-to-camera,
+    centre c): ``residuals(R, c)``, 1e3 each when a point falls behind the camera."""
+    camera = intr.to_pycolmap()
+
+    def residuals(rot: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        cam = (xyz - centre) @ rot.T
+        if (cam[:, 2] <= 0).any():
+            return np.full(2 * len(xy), 1e3)
+        return (np.asarray(camera.img_from_cam(cam), np.float64) - xy).ravel()
+
+    return residuals
+
+
+def centre_estimate(cam_from_world: np.ndarray, intr: Intrinsics, xy: np.ndarray,
+                    xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:  # fmt: skip
+    """The camera centre's least-squares estimate from the inliers' reprojection errors and
+    its Fisher information (3, 3): Gauss-Newton from the frame's pose over the rotation and
+    the centre (JᵀJ / σ², σ² the residuals' variance per coordinate), the rotation then
+    marginalized (the Schur complement). The information is small along a direction the
+    points hardly constrain (the depth of a view down a street, a height traded for a
+    pitch). None with fewer than 7 inliers."""
     n = len(xy)
     if n <= 6:
         return None
-    e0 = reprojection_errors(r.cam_from_world, intr, xy, xyz)
-    var = max(float((e0**2).sum()) / (n - 6), 1e-12)
-    camera = intr.to_pycolmap()
-    local = xyz - centre
+    residuals = _projector(intr, xy, xyz)
+    rot, centre = cam_from_world[:, :3], projection_center(cam_from_world)
+    for _ in range(GAUSS_NEWTON_ITERATIONS):
+        res = residuals(rot, centre)
+        jac = np.stack(
+            [(residuals(exp_so3(d) @ rot, centre) - res) / STEP for d in np.eye(3) * STEP]
+            + [(residuals(rot, centre + d) - res) / STEP for d in np.eye(3) * STEP], 1
+        )  # fmt: skip
+        step = np.linalg.lstsq(jac, -res, rcond=None)[0]
+        rot, centre = exp_so3(step[:3]) @ rot, centre + step[3:]
+    res = residuals(rot, centre)
+    var = max(float(res @ res) / (2 * n - 6), 1e-12)
+    h = jac.T @ jac / var
+    rr, rc, cc = h[:3, :3], h[:3, 3:], h[3:, 3:]
+    return centre, cc - rc.T @ np.linalg.solve(rr + 1e-12 * np.eye(3), rc)
 
-    def residuals(rot: np.ndarray) -> np.ndarray:
-        cam = local @ rot.T
-        if (cam[:, 2] <= 0).any():
-            return np.full(2 * n, 1e3)
-        return (np.asarray(camera.img_from_cam(cam), np.float64) - xy).ravel()
 
+def nearest_in_region(target: np.ndarray, centre: np.ndarray, info: np.ndarray,
+                      bound: float = CHI2_3_99) -> np.ndarray:  # fmt: skip
+    """The point nearest ``target`` in the confidence region {c : (c − centre)ᵀ info
+    (c − centre) ≤ bound} of a centre: ``target`` itself when inside, else on the region's
+    boundary, moved freely along the directions the frame hardly constrains (Lagrange:
+    yᵢ = bᵢ / (1 + μλᵢ) in info's eigenbasis, μ by bisection)."""
+    lam, vec = np.linalg.eigh(info)
+    lam = np.maximum(lam, 0.0)
+    b = vec.T @ (target - centre)
+    if float(lam @ b**2) <= bound:
+        return target
+    lo, hi = 0.0, 1.0
+    while float(lam @ (b / (1 + hi * lam)) ** 2) > bound:
+        hi *= 4
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if float(lam @ (b / (1 + mid * lam)) ** 2) > bound else (lo, mid)
+    return centre + vec @ (b / (1 + hi * lam))
+
+
+def _at_centre(centre: np.ndarray, rotation: np.ndarray, intr: Intrinsics,
+               r: LocalizationResult) -> np.ndarray:  # fmt: skip
+    """The frame's pose with its centre at ``centre`` and its rotation re-solved there on
+    its inliers (Gauss-Newton from ``rotation``)."""
+    residuals = _projector(intr, r.inlier_xy, r.inlier_xyz)
     rot = rotation
     for _ in range(ROTATION_ITERATIONS):
-        res = residuals(rot)
-        jac = np.stack([(residuals(exp_so3(d) @ rot) - res) / STEP
+        res = residuals(rot, centre)
+        jac = np.stack([(residuals(exp_so3(d) @ rot, centre) - res) / STEP
                         for d in np.eye(3) * STEP], 1)  # fmt: skip
         delta = np.linalg.lstsq(jac, -res, rcond=None)[0]
         rot = exp_so3(delta) @ rot
         if np.linalg.norm(delta) < 1e-9:
             break
-    rise = float((residuals(rot) ** 2).sum() - (e0**2).sum())
-    if rise / var > CHI2_3_99:
-        return None
     return np.hstack([rot, (-rot @ centre)[:, None]])
-
-
-ROTATION_ITERATIONS = 5
-STEP = 1e-6  # radians: the numerical Jacobian's step
 
 
 def _implausible(k: int, idx: np.ndarray, times, poses, cp: ClipParams) -> bool:
