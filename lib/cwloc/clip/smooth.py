@@ -4,7 +4,8 @@ bisquare robustness weights from the residuals, B(e / 6s) with s their median), 
 local quadratic (Cleveland & Devlin, JASA 1988) so that a steady turn or acceleration is
 followed rather than blurred. Centres are fitted in the world frame, rotations in the tangent
 space at each frame (the rotation vectors of R_j R_iᵀ). A frame without a pose between posed
-ones gets the fit at its time (interpolated); none is extrapolated past the first or last."""
+ones gets the fit at its time (interpolated, by a local cubic); none is extrapolated past
+the first or last."""
 
 from __future__ import annotations
 
@@ -13,6 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 DEGREE = 2  # local polynomial degree (Cleveland & Devlin's quadratic loess)
+# a frame without its own pose (a gap) is fitted by the local cubic: no own measurement to
+# average, and the quadratic cuts across the inflection of a turn that speeds up and slows
+# down (chosen between 2 and 3 on the clips of seeds 0-2: seed 0's turn, in its gap, 5.3° ->
+# 1.3°; a cubic at every frame smooths less: jitter up to 1.5x the truth's, from 1.1x)
+GAP_DEGREE = 3
 ROBUSTNESS_ITERATIONS = 2  # Cleveland's t = 2
 OUTLIER = 6.0  # bisquare weights vanish beyond 6 × the median residual (Cleveland, Sec. 2)
 # a frame's fit uses the posed frames turned less than this from its tangent space's frame:
@@ -128,18 +134,22 @@ def _fit(times, rotation, center, idx, robust, targets, r):
         tricube = (1 - (d / h) ** 3) ** 3
         x = t[order] - times[i]
         local = log_so3(rotation[idx[order]] @ rotation[base].T)
+        own = idx[order] == i
+        top = DEGREE if own.any() else GAP_DEGREE
         fit_c[k], weights = _local_fit(x, center[idx[order]], tricube * robust[0, order],
-                                       center[base])  # fmt: skip
-        hat[k] = weights[idx[order] == i].sum()
-        fit_r[k] = exp_so3(_local_fit(x, local, tricube * robust[1, order], 0)[0]) @ rotation[base]
+                                       center[base], top)  # fmt: skip
+        hat[k] = weights[own].sum()
+        fit_r[k] = (
+            exp_so3(_local_fit(x, local, tricube * robust[1, order], 0, top)[0]) @ rotation[base]
+        )
     return fit_r, fit_c, hat
 
 
-def _local_fit(x: np.ndarray, y: np.ndarray, w: np.ndarray, fallback):
-    """The weighted local polynomial (degree ≤ ``DEGREE``) of ``y`` over ``x`` at x = 0,
+def _local_fit(x: np.ndarray, y: np.ndarray, w: np.ndarray, fallback, top: int):
+    """The weighted local polynomial (degree ≤ ``top``) of ``y`` over ``x`` at x = 0,
     and its weight on each point (the fit is their weighted sum: a row of the hat
     matrix); ``fallback`` (weights 0) without two weighted points."""
-    degree = min(DEGREE, len(x) - 1, int((w > 0).sum()) - 1)
+    degree = min(top, len(x) - 1, int((w > 0).sum()) - 1)
     if degree < 1 or w.sum() <= 0:
         return np.broadcast_to(fallback, y.shape[1:]).astype(np.float64), np.zeros(len(x))
     design = np.vander(x, degree + 1, increasing=True)
