@@ -332,15 +332,15 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
     centre = np.array([projection_center(m) for m in poses])
     path = smooth_path(times, rot, centre, posed, cp.smooth_window)
     idx = np.flatnonzero(posed)
-    estimates: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for k in idx:
+    estimates: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # none: the poses as they are
+    for k in idx if cp.smooth_window else []:
         r = frames[k].raw
         if len(r.inlier_xy) and r.inlier_xyz.shape == (len(r.inlier_xy), 3):
             est = centre_estimate(r.cam_from_world, camera or r.intrinsics, r.inlier_xy,
                                   r.inlier_xyz)  # fmt: skip
             if est is not None:
                 estimates[int(k)] = est
-    scale = _residual_scale(path, estimates) if cp.smooth_window else 1.0
+    scale = _residual_scale(path, estimates)
     own_focal = [k for k in idx if frames[k].raw.intrinsics is not None]
     for k, f in enumerate(frames):
         if path.fitted[k]:
