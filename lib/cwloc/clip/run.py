@@ -313,11 +313,12 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
     The smoother may move a localized frame's centre only within that frame's own
     confidence region, per direction: {c : (c − ĉ)ᵀ Λ (c − ĉ) ≤ χ²₃(0.99)}, ĉ the centre's
     least-squares estimate from the frame's inliers and Λ its information
-    (``centre_estimate``), deflated by the clip's residual scale (``_residual_scale``). The
-    frame takes the point of that region nearest the smoothed centre (the smoothed centre
-    itself when inside; a view down a street moves freely along the height or depth its
-    points hardly fix, not across what they fix), its rotation re-solved there on its
-    inliers. A frame is an outlier (``interpolated``, the fit between its neighbours) only
+    (``centre_estimate``) divided by ``INFORMATION_DEFLATION``. The frame takes the point of
+    that region nearest the smoothed centre (the smoothed centre itself when inside; a view
+    down a street moves freely along the height or depth its points hardly fix, not across
+    what they fix), its rotation re-solved there on its inliers; it keeps its own pose when
+    the fit is not ``COMPATIBLE`` with it (the smoother lags real motion there). A frame is
+    an outlier (``interpolated``, the fit between its neighbours) only
     when the smoother gave it no weight, the fit is outside its confidence region, and,
     even moved within that region, the clip's speed bound (``max_speed``, ``max_turn``)
     forbids its pose from every posed neighbour's or reaching it from them needs more than
@@ -340,7 +341,6 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
                                   r.inlier_xyz)  # fmt: skip
             if est is not None:
                 estimates[int(k)] = est
-    scale = _residual_scale(path, estimates)
     own_focal = [k for k in idx if frames[k].raw.intrinsics is not None]
     for k, f in enumerate(frames):
         if path.fitted[k]:
@@ -359,10 +359,13 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
         at, inside = r.cam_from_world, False
         if f.cam_from_world is not None and k in estimates:
             est, info = estimates[k]
+            info = info / INFORMATION_DEFLATION
             target = path.center[k]
-            c = nearest_in_region(target, est, info / scale)
-            inside = c is target
-            at = _at_centre(c, path.rotation[k], intr, r)
+            d2 = float((target - est) @ info @ (target - est))
+            inside = d2 <= CHI2_3_99
+            if d2 <= COMPATIBLE * CHI2_3_99:
+                c = nearest_in_region(target, est, info)
+                at = _at_centre(c, path.rotation[k], intr, r)
         moved = [*poses[:k], at, *poses[k + 1 :]]  # its pose as near the fit as it allows
         f.outlier = bool(path.outlier[k]) and not inside and _implausible(k, idx, times, moved, cp)
         if f.outlier:
@@ -373,23 +376,6 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
             f.cam_from_world = at
         if own and f.cam_from_world is not None:
             f.reprojection_after = _mean_error(f.cam_from_world, intr, r)
-
-
-def _residual_scale(path, estimates: dict[int, tuple[np.ndarray, np.ndarray]]) -> float:
-    """How much the frames' centres scatter about the smoothed path beyond what their
-    information allows: the median of (c̃ − ĉ)ᵀ Λ (c̃ − ĉ) / (1 − h) over the frames (c̃ the
-    smoothed centre, h the frame's leverage in it: the residual's variance shrinks by
-    1 − h), against χ²₃'s median; at least 1. The pixel residuals miss the model points'
-    own errors, which consecutive frames share, so the information from them alone
-    overstates how well a centre is fixed (on the clips of seeds 0–2 the true centre's
-    median (c − ĉ)ᵀ Λ (c − ĉ) is 2.3–7.4, against χ²₃'s 2.37)."""
-    if not estimates:
-        return 1.0
-    d2 = []
-    for k, (est, info) in estimates.items():
-        e = path.center[k] - est
-        d2.append(float(e @ info @ e) / max(1.0 - path.leverage[k], MIN_RESIDUAL_SHARE))
-    return max(1.0, float(np.median(d2)) / CHI2_3_MEDIAN)
 
 
 def _focal_at(k: int, frames: list[FrameResult], times: np.ndarray, own: list[int]):
@@ -404,8 +390,18 @@ def _focal_at(k: int, frames: list[FrameResult], times: np.ndarray, own: list[in
 
 
 CHI2_3_99 = 11.34  # the 99 % quantile of χ² with 3 degrees of freedom (a centre's)
-CHI2_3_MEDIAN = 2.366  # the median of χ² with 3 degrees of freedom
-MIN_RESIDUAL_SHARE = 0.1  # 1 − h at least this (a frame that is its own fit: no residual)
+# The Fisher information from the pixel residuals alone overstates how well a centre is
+# fixed: it leaves out the model points' own errors, which consecutive frames share. On the
+# clips of seeds 0-2 (357 frames) the true centre's (c − ĉ)ᵀ Λ (c − ĉ) is 1.6-1.75 × χ²₃'s
+# quantiles up to the 95th and 2.7 × at the 99th: Λ divided by 2.7 puts the truth inside its
+# 99 % region for 99 % of those frames.
+INFORMATION_DEFLATION = 2.7
+# The fit is a candidate for a frame's centre only when their difference passes the 99 %
+# test with its covariance at most twice the frame's (the fit at least as precise as one
+# frame): (c̃ − ĉ)ᵀ Λ (c̃ − ĉ) ≤ 2 χ²₃(0.99). Beyond, the smoother does not follow the motion
+# there (the fox clip, 1 frame/s handheld: 500 to 4·10⁶; seeds 0-2's clips: at most 16) and
+# the frame keeps its own pose.
+COMPATIBLE = 2.0
 ROTATION_ITERATIONS = 5
 STEP = 1e-6  # radians and model units: the numerical Jacobians' step
 GAUSS_NEWTON_ITERATIONS = 3

@@ -68,9 +68,6 @@ class Smoothed:
     center: np.ndarray  # (N, 3)
     fitted: np.ndarray  # (N,) bool
     outlier: np.ndarray  # (N,) bool
-    # (N,) a posed frame's leverage: the weight of its own centre in its centre's fit (the
-    # hat matrix's diagonal, Cleveland & Devlin 1988, Sec. 3.1); 0 where not posed
-    leverage: np.ndarray
 
 
 def smooth_path(
@@ -85,25 +82,23 @@ def smooth_path(
     out_r, out_c = np.repeat(np.eye(3)[None], n, 0), np.zeros((n, 3))
     fitted = np.zeros(n, bool)
     outlier = np.zeros(n, bool)
-    leverage = np.zeros(n)
     if len(idx) == 0:
-        return Smoothed(out_r, out_c, fitted, outlier, leverage)
+        return Smoothed(out_r, out_c, fitted, outlier)
     inside = (times >= times[idx[0]]) & (times <= times[idx[-1]])
     r = max(2 * window + 1, 2)
     robust = np.ones((2, len(idx)))  # the centres' and the rotations' robustness weights
     for iteration in range(ROBUSTNESS_ITERATIONS + 1 if window else 1):
         last = iteration == ROBUSTNESS_ITERATIONS or not window
         targets = np.flatnonzero(inside) if last else idx
-        fit_r, fit_c, hat = _fit(times, rotation, center, idx, robust, targets, r)
+        fit_r, fit_c = _fit(times, rotation, center, idx, robust, targets, r)
         if last:
             out_r[targets], out_c[targets] = fit_r, fit_c
-            leverage[targets] = np.where(posed[targets], hat, 0.0)
             fitted[targets] = True
             break
         robust[0] = _bisquare(np.linalg.norm(fit_c - center[idx], axis=1))
         robust[1] = _bisquare(np.radians(angle_deg(fit_r, rotation[idx])))
     outlier[idx[robust[0] == 0]] = True
-    return Smoothed(out_r, out_c, fitted, outlier, leverage)
+    return Smoothed(out_r, out_c, fitted, outlier)
 
 
 def _bisquare(e: np.ndarray) -> np.ndarray:
@@ -116,11 +111,10 @@ def _bisquare(e: np.ndarray) -> np.ndarray:
 
 def _fit(times, rotation, center, idx, robust, targets, r):
     """The weighted local fit at the times of ``targets`` from the posed frames ``idx``
-    (centres and rotations each with their own robustness weights, ``robust`` (2, n)),
-    and the weight of each target's own centre in its centre's fit (0 if not used)."""
+    (centres and rotations each with their own robustness weights, ``robust`` (2, n));
+    a target without its own pose among them is fitted by the local cubic."""
     t = times[idx]
     fit_r, fit_c = np.zeros((len(targets), 3, 3)), np.zeros((len(targets), 3))
-    hat = np.zeros(len(targets))
     use = robust.max(0) > 0
     for k, i in enumerate(targets):
         dist = np.abs(t - times[i])
@@ -134,25 +128,19 @@ def _fit(times, rotation, center, idx, robust, targets, r):
         tricube = (1 - (d / h) ** 3) ** 3
         x = t[order] - times[i]
         local = log_so3(rotation[idx[order]] @ rotation[base].T)
-        own = idx[order] == i
-        top = DEGREE if own.any() else GAP_DEGREE
-        fit_c[k], weights = _local_fit(x, center[idx[order]], tricube * robust[0, order],
-                                       center[base], top)  # fmt: skip
-        hat[k] = weights[own].sum()
+        top = DEGREE if (idx[order] == i).any() else GAP_DEGREE
+        fit_c[k] = _local_fit(x, center[idx[order]], tricube * robust[0, order], center[base], top)
         fit_r[k] = (
-            exp_so3(_local_fit(x, local, tricube * robust[1, order], 0, top)[0]) @ rotation[base]
+            exp_so3(_local_fit(x, local, tricube * robust[1, order], 0, top)) @ rotation[base]
         )
-    return fit_r, fit_c, hat
+    return fit_r, fit_c
 
 
-def _local_fit(x: np.ndarray, y: np.ndarray, w: np.ndarray, fallback, top: int):
-    """The weighted local polynomial (degree ≤ ``top``) of ``y`` over ``x`` at x = 0,
-    and its weight on each point (the fit is their weighted sum: a row of the hat
-    matrix); ``fallback`` (weights 0) without two weighted points."""
+def _local_fit(x: np.ndarray, y: np.ndarray, w: np.ndarray, fallback, top: int) -> np.ndarray:
+    """The weighted local polynomial (degree ≤ ``top``) of ``y`` over ``x`` at x = 0;
+    ``fallback`` without two weighted points."""
     degree = min(top, len(x) - 1, int((w > 0).sum()) - 1)
     if degree < 1 or w.sum() <= 0:
-        return np.broadcast_to(fallback, y.shape[1:]).astype(np.float64), np.zeros(len(x))
-    design = np.vander(x, degree + 1, increasing=True)
-    gram = design.T @ (design * w[:, None])
-    weights = design @ np.linalg.lstsq(gram, np.eye(degree + 1)[0], rcond=None)[0] * w
-    return weights @ y, weights
+        return np.broadcast_to(fallback, y.shape[1:]).astype(np.float64)
+    design = np.vander(x, degree + 1, increasing=True) * np.sqrt(w)[:, None]
+    return np.linalg.lstsq(design, y * np.sqrt(w)[:, None], rcond=None)[0][0]
