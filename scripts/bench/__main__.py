@@ -513,14 +513,16 @@ def section_recognition_anytime(b: Bench) -> None:
 
 def section_extraction(b: Bench) -> None:
     """SIFT options: first_octave −1 / 0 × max_image_size 1024 / 1600 / 3200, on high-res
-    renders of the queries (same ground truth, focal scaled with the size)."""
+    renders of the queries (same ground truth, focal scaled with the size), in one pass at
+    that size (``coarse_image_size`` 0: the anytime passes would stop at their first size,
+    whatever the option)."""
     label = b.cfg.extraction_scene
     scene, loc = b.scene(label), b.localizer(label)
     queries = hires_queries(b, label, b.cfg.extraction_queries)
     rows, data = [], []
     for octave in (-1, 0):
         for size in (1024, 1600, 3200):
-            p = LocalizeParams(first_octave=octave, max_image_size=size)
+            p = LocalizeParams(first_octave=octave, max_image_size=size, coarse_image_size=0)
             outs = run_queries([(loc, q) for q in queries], p)
             r = summarize(f"octave {octave}, max {size}", outs)
             feats = float(np.median([o.counts.get("features", 0) for o in outs]))
