@@ -148,3 +148,18 @@ def child_pids(pid: int) -> list[int]:
             if int(fields[1]) == pid:
                 out.append(int(entry))
     return out
+
+
+def unless_localized_expect_failure(result, truth, reason: str, center: float = 0.05) -> None:
+    """For a photo whose localization depends on the build of the test scene (``reason``):
+    a localized result is checked by the caller as any other (never a wrong camera, on
+    every build); any other result is an expected failure, its reason saying whether the
+    true pose (a candidate within ``center`` m) was listed."""
+    if result.status == "localized":
+        return
+    from cwloc.model.camera import pose_errors, qvec_to_rotmat
+
+    errors = [pose_errors(np.hstack([qvec_to_rotmat(np.array(c["qvec"])), np.c_[c["tvec"]]]),
+                          truth)[0] for c in result.candidates]  # fmt: skip
+    listed = "listed" if min(errors, default=np.inf) < center else "not listed"
+    pytest.xfail(f"{reason}: {result.status}, the true pose {listed} ({len(errors)} candidates)")

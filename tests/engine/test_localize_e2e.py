@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import unless_localized_expect_failure
 
 from cwloc.localizer import Localizer
 from cwloc.methods import METHODS
@@ -88,18 +89,20 @@ QUERY_NAMES = [f"q{i}.png" for i in range(6)]  # the test scene's queries (asser
 # level: q1 came back ambiguous for vf and gf on one build (unique log10 p -3.3 / -3.9,
 # level -4.6; gf listed only the twin), localized on another (-8.4 / -7.5; vfgf -5.0 / -10.4).
 # Reported on issue 11: the inliers' own support should count (e.g. fitted on a held-out half).
-VFGF_Q1 = pytest.mark.xfail(strict=False, reason="VFGF_Q1: place check power, build-dependent")
+# A localized result is checked on every build (never a wrong camera); an ambiguous one is
+# an expected failure (``unless_localized_expect_failure``).
+VFGF_Q1 = "VFGF_Q1: place check power, build-dependent"
 
 
 @pytest.mark.parametrize("query", QUERY_NAMES)
 @pytest.mark.parametrize("method", list(METHODS))
 def test_every_method_localizes_every_query(scene, localizer, intrinsics, memo_features, method,
-                                           query, request):  # fmt: skip
+                                           query):  # fmt: skip
     assert [q.name for q in scene.queries] == QUERY_NAMES
-    if method in ("vf", "gf", "vfgf") and query == "q1.png":
-        request.applymarker(VFGF_Q1)
     q = scene.queries[QUERY_NAMES.index(query)]
     r = localizer.localize(q, LocalizeParams(method=method, **FULL), intrinsics[q.name])
+    if method in ("vf", "gf", "vfgf") and query == "q1.png":
+        unless_localized_expect_failure(r, scene.gt_pose(q.name), VFGF_Q1)
     assert r.status == "localized", (r.status, r.reason)
     dc, dr = _errors(r, scene)
     assert dc < METHOD_CENTER_ERROR and dr < METHOD_ROTATION_ERROR, (dc, dr)

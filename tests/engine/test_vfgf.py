@@ -7,6 +7,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 import pytest
+from conftest import unless_localized_expect_failure
 
 from cwloc import argparams, matches
 from cwloc.cw.index import csr
@@ -217,12 +218,12 @@ def test_local_visibility_is_its_own_cache_entry(localizer):
 
 
 @pytest.mark.parametrize("i", range(6))
-def test_vfgf_localizes_every_query_with_known_focal(scene, localizer, intrinsics, request, i):
-    if i == 1:  # see VFGF_Q1 in test_localize_e2e.py: place check power, build-dependent
-        request.applymarker(pytest.mark.xfail(strict=False, reason="VFGF_Q1"))
+def test_vfgf_localizes_every_query_with_known_focal(scene, localizer, intrinsics, i):
     assert len(scene.queries) == 6
     for q in scene.queries[i : i + 1]:
         r = localizer.localize(q, LocalizeParams(method="vfgf"), intrinsics[q.name])
+        if i == 1:  # see VFGF_Q1 in test_localize_e2e.py: place check power, build-dependent
+            unless_localized_expect_failure(r, scene.gt_pose(q.name), "VFGF_Q1")
         assert r.localized, r.reason
         dc, dr = pose_errors(r.cam_from_world, scene.gt_pose(q.name))
         assert dc < MAX_CENTER_ERROR and dr < MAX_ROTATION_ERROR, (q.name, dc, dr)
@@ -235,11 +236,11 @@ def test_vfgf_localizes_every_query_with_known_focal(scene, localizer, intrinsic
 
 @pytest.mark.parametrize("query", [0, 1])
 @pytest.mark.parametrize("method", ["vf", "gf"])
-def test_vf_and_gf_alone_localize(scene, localizer, intrinsics, request, method, query):
-    if query == 1:  # see VFGF_Q1 in test_localize_e2e.py: place check power, build-dependent
-        request.applymarker(pytest.mark.xfail(strict=False, reason="VFGF_Q1"))
+def test_vf_and_gf_alone_localize(scene, localizer, intrinsics, method, query):
     for q in scene.queries[query : query + 1]:
         r = localizer.localize(q, LocalizeParams(method=method), intrinsics[q.name])
+        if query == 1:  # see VFGF_Q1 in test_localize_e2e.py: place check power, build-dependent
+            unless_localized_expect_failure(r, scene.gt_pose(q.name), "VFGF_Q1")
         assert r.localized, r.reason
         dc, dr = pose_errors(r.cam_from_world, scene.gt_pose(q.name))
         assert dc < MAX_CENTER_ERROR and dr < MAX_ROTATION_ERROR, (q.name, dc, dr)
