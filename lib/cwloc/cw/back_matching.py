@@ -49,15 +49,9 @@ def match_cluster(
     cluster (another place, see :func:`back_matching`) is searched for look-alikes: views
     of repeated structure first, and given up after ``RIVAL_GIVE_UP`` views per needed
     match."""
-    views = index.views_of_cluster(c)
-    points = index.model.view_point[views]
-    degree = np.diff(index.point_image_start)[points]
-    if rival:
-        views = views[np.lexsort((-degree, ~index.point_repeated[points]))]
-        if needed is not None:
-            views = views[: RIVAL_GIVE_UP * needed]
-    else:
-        views = views[np.argsort(-degree, kind="stable")]
+    views = index.views_by_priority(c, repeated_first=rival)
+    if rival and needed is not None:
+        views = views[: RIVAL_GIVE_UP * needed]
     fs, ps, ds, searched = [], [], [], 0
     new = np.zeros(0, np.int64)
     while searched < len(views) and (needed is None or len(new) < needed):

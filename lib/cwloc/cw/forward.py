@@ -10,8 +10,11 @@ from cwloc.cw.index import LocIndex
 from cwloc.cw.ratio_tests import k_ratio
 from cwloc.params import LocalizeParams
 
-_MIN_BATCH = 32  # query features per FLANN call, at least
-_MARGIN = 1.1  # batch size: 10 % more than the pass rate so far says is needed
+# Query features per FLANN call, at least. A call costs 18 µs beside 197 µs per feature
+# searched (the 1M-view scene, checks 128), so batches are sized to what the pass rate so far
+# says is needed, without a margin: the features searched past the n_f-th passing one are
+# wasted (22 per photo on that scene with a 10 % margin and batches of at least 32, 6 now).
+_MIN_BATCH = 4
 _MIN_RATE = 0.05  # pass rate assumed at least when sizing a batch
 
 
@@ -37,7 +40,7 @@ def forward_matching(index: LocIndex, desc: np.ndarray, p: LocalizeParams) -> Fo
     passed = 0
     while passed < n_f and searched < len(order):
         rate = passed / searched if searched else 1.0
-        size = int(np.ceil(_MARGIN * (n_f - passed) / max(rate, _MIN_RATE)))
+        size = int(np.ceil((n_f - passed) / max(rate, _MIN_RATE)))
         batch = order[searched : searched + max(_MIN_BATCH, size)]
         searched += len(batch)
         views, d2 = index.flann.knnSearch(desc[batch], k + 1, params={"checks": p.checks})

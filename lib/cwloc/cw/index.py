@@ -7,7 +7,7 @@ import functools
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -80,6 +80,7 @@ class LocIndex:
     place_radius: float  # distance between distinct places (model units), see place_radius()
     build_seconds: float = 0.0
     cache_root: Path | None = None  # the cache it came from: derived entries go there too
+    _priority: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def num_clusters(self) -> int:
@@ -123,6 +124,24 @@ class LocIndex:
 
     def views_of_cluster(self, c: int) -> np.ndarray:
         return self.cluster_views[self.cluster_start[c] : self.cluster_start[c + 1]]
+
+    def views_by_priority(self, c: int, repeated_first: bool = False) -> np.ndarray:
+        """The views of cluster ``c``, those of points seen by more images first (their degree
+        in the visibility graph, the priority of Li et al.), ties in view order; with
+        ``repeated_first``, the views of repeated structure before the others. The same for
+        every query, so sorted once per cluster (sorting a cluster's ~20k views on every visit
+        cost ~2 ms of back matching's visits on the 1M-view scene)."""
+        key = (c, repeated_first)
+        if key not in self._priority:
+            views = self.views_of_cluster(c)
+            points = self.model.view_point[views]
+            degree = self.point_image_start[points + 1] - self.point_image_start[points]
+            if repeated_first:
+                order = np.lexsort((-degree, ~self.point_repeated[points]))
+            else:
+                order = np.argsort(-degree, kind="stable")
+            self._priority[key] = views[order]
+        return self._priority[key]
 
     def clusters_of_point(self, p: int) -> np.ndarray:
         return self.point_clusters[self.point_cluster_start[p] : self.point_cluster_start[p + 1]]

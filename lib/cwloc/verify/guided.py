@@ -132,16 +132,23 @@ def predict(
     cos_max = math.cos(math.radians(p.verify_angle))
     near = np.flatnonzero(axes @ axis >= cos_max)
     near = near[np.argsort(np.linalg.norm(centers[near] - center, axis=1))[: p.verify_images]]
-    views, _ = gather(*index.image_views, near)  # nearest camera's views first
-    xyz = index.model.xyz[index.model.view_point[views]]
+    values, starts = index.image_views
+    lo, hi = starts[near], starts[near + 1]
+    views = np.concatenate([values[:0]] + [values[a:b] for a, b in zip(lo, hi, strict=True)])
+    view_point = index.model.view_point[views]
+    xyz = index.model.xyz[view_point]
     to_pose = center - xyz
-    to_model = centers[index.model.view_image[views]] - xyz
+    to_model = np.repeat(centers[near], hi - lo, axis=0) - xyz  # each view's camera
     cos = np.einsum("ij,ij->i", to_pose, to_model) / np.maximum(
         np.linalg.norm(to_pose, axis=1) * np.linalg.norm(to_model, axis=1), 1e-12
     )
-    views = views[cos >= cos_max]
-    points, first = np.unique(index.model.view_point[views], return_index=True)
-    views = views[first]
+    seen = np.flatnonzero(cos >= cos_max)
+    # each point once, with its first view: sorted (point, position) keys, a plain sort of
+    # distinct int64 (4× np.unique's stable argsort on ~35k views)
+    key = np.sort(view_point[seen].astype(np.int64) * len(seen) + np.arange(len(seen)))
+    point, at = np.divmod(key, max(len(seen), 1))
+    first = np.r_[True, point[1:] != point[:-1]] if len(key) else np.zeros(0, bool)
+    points, views = point[first], views[seen[at[first]]]
     cam = index.model.xyz[points] @ cam_from_world[:, :3].T + cam_from_world[:, 3]
     front = cam[:, 2] > 0
     points, views, cam = points[front], views[front], cam[front]
@@ -180,11 +187,12 @@ def _pairs(uv: np.ndarray, xy: np.ndarray, radius: float) -> tuple[np.ndarray, n
 
 def _distances(a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     """‖a[ia] − b[ib]‖ of uint8 descriptors, in blocks (integer arithmetic: a gather of
-    128-byte rows, twice as fast as float32 ones on a million views)."""
+    128-byte rows, twice as fast as float32 ones on a million views; int32 sums are exact,
+    128 · 255² < 2³¹)."""
     out = np.empty(len(ia), np.float32)
     for s in range(0, len(ia), _PAIR_BLOCK):
         d = a[ia[s : s + _PAIR_BLOCK]].astype(np.int16) - b[ib[s : s + _PAIR_BLOCK]]
-        out[s : s + _PAIR_BLOCK] = np.sqrt(np.einsum("ij,ij->i", d, d, dtype=np.int64))
+        out[s : s + _PAIR_BLOCK] = np.sqrt(np.einsum("ij,ij->i", d, d, dtype=np.int32))
     return out
 
 
@@ -287,22 +295,18 @@ def _repeated_share(index: LocIndex, around: np.ndarray, points: np.ndarray) -> 
     """Share of repeated points among ``around`` near each of ``points``: in the 3 × 3 × 3
     grid cells of side ``NEIGHBOURHOOD`` × the place radius around it."""
     side = NEIGHBOURHOOD * index.place_radius
-    cells = np.floor(index.model.xyz[around] / side).astype(np.int64)
-    keys, inverse = np.unique(cells, axis=0, return_inverse=True)
-    inverse = inverse.ravel()
-    total = np.bincount(inverse, minlength=len(keys))
-    repeated = np.bincount(inverse, index.point_repeated[around], minlength=len(keys))
-    base = np.floor(index.model.xyz[points] / side).astype(np.int64)
-    near_total = np.zeros(len(points))
-    near_repeated = np.zeros(len(points))
-    flat = keys @ np.array([1 << 42, 1 << 21, 1])  # cell coordinates stay far below 2^20
-    order = np.argsort(flat)
-    for offset in np.stack(np.meshgrid(*[(-1, 0, 1)] * 3), -1).reshape(-1, 3):
-        want = (base + offset) @ np.array([1 << 42, 1 << 21, 1])
-        at = np.clip(np.searchsorted(flat[order], want), 0, len(order) - 1)
-        hit = flat[order][at] == want
-        near_total[hit] += total[order][at][hit]
-        near_repeated[hit] += repeated[order][at][hit]
+    weights = np.array([1 << 42, 1 << 21, 1])  # cell coordinates stay far below 2^20
+    cells = np.floor(index.model.xyz[around] / side).astype(np.int64) @ weights
+    flat, inverse = np.unique(cells, return_inverse=True)  # sorted cell keys
+    total = np.bincount(inverse, minlength=len(flat))
+    repeated = np.bincount(inverse, index.point_repeated[around], minlength=len(flat))
+    base = np.floor(index.model.xyz[points] / side).astype(np.int64) @ weights
+    offsets = np.stack(np.meshgrid(*[(-1, 0, 1)] * 3), -1).reshape(-1, 3) @ weights
+    want = base[:, None] + offsets  # (n, 27) the 3 × 3 × 3 cells around each point
+    at = np.clip(np.searchsorted(flat, want), 0, len(flat) - 1)
+    hit = flat[at] == want
+    near_total = np.where(hit, total[at], 0).sum(1)
+    near_repeated = np.where(hit, repeated[at], 0).sum(1)
     return near_repeated / np.maximum(near_total, 1)
 
 
