@@ -49,8 +49,10 @@ def _stages(rows: Sequence[MethodRow]) -> list[str]:
 
 def _other(row: MethodRow) -> float:
     """Median time of the stages outside the paper's four (e.g. a filter of another method),
-    summed; nan when the method has none."""
-    vals = [v for k, v in row.stage_median.items() if k not in PAPER_STAGES and math.isfinite(v)]
+    summed; nan when the method has none. A stage's CPU time (``verification_cpu``) is the
+    same work as its wall time and is not added to it."""
+    vals = [v for k, v in row.stage_median.items()
+            if k not in PAPER_STAGES and not k.endswith("_cpu") and math.isfinite(v)]  # fmt: skip
     return float(sum(vals)) if vals else float("nan")
 
 

@@ -9,7 +9,7 @@ import numpy as np
 from cwloc import cache
 from cwloc.cw.back_matching import back_matching
 from cwloc.cw.clustering import covisibility, spectral_clusters
-from cwloc.cw.index import csr, exact_nearest
+from cwloc.cw.index import LocIndex, csr, exact_nearest
 from cwloc.nn import best_per, gather, query_tree
 from cwloc.params import LocalizeParams
 
@@ -75,9 +75,11 @@ class _TinyIndex:
         pc = np.unique(np.stack([view_point, view_cluster], 1), axis=0)
         self.point_clusters, self.point_cluster_start = csr(pc[:, 0], pc[:, 1], 30)
         self.point_image_start = np.arange(31)  # every point seen by one image
+        self.point_repeated = np.zeros(30, dtype=bool)
+        self._priority = {}
 
-    def views_of_cluster(self, c):
-        return self.cluster_views[self.cluster_start[c] : self.cluster_start[c + 1]]
+    views_of_cluster = LocIndex.views_of_cluster
+    views_by_priority = LocIndex.views_by_priority
 
 
 def test_back_matching_visits_by_votes_and_propagates():

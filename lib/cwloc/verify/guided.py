@@ -132,7 +132,7 @@ def predict(
     cos_max = math.cos(math.radians(p.verify_angle))
     near = np.flatnonzero(axes @ axis >= cos_max)
     near = near[np.argsort(np.linalg.norm(centers[near] - center, axis=1))[: p.verify_images]]
-    values, starts = index.image_views
+    values, starts = index.image_views  # the nearest camera's views first
     lo, hi = starts[near], starts[near + 1]
     views = np.concatenate([values[:0]] + [values[a:b] for a, b in zip(lo, hi, strict=True)])
     view_point = index.model.view_point[views]
