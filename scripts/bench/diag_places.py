@@ -34,8 +34,30 @@ log = logging.getLogger(__name__)
 
 def _observe():
     """Wrap the engine's place check to keep its last verdict and hypotheses (observes only)."""
-    seen = {"fitted": {}}
+    seen = {"fitted": {}, "groups": [], "transfers": [], "rival": None}
     original, original_evidence = places.verify_place, places.evidence
+    original_groups, original_transfer = places.look_alike_places, places.rigid_transfer
+    original_rival, original_hypotheses = places.find_rival, places.hypotheses
+
+    def hypotheses(index, photo_xy, desc, feature, point, best, *args):
+        seen["groups"], seen["transfers"], seen["best"] = [], [], best
+        seen["pairs"] = places.look_alike_pairs(index, desc, feature, point, best, args[-1])
+        seen["index"], seen["point"] = index, point
+        hyps = original_hypotheses(index, photo_xy, desc, feature, point, best, *args)
+        seen["source"] = {id(h): _source(h, seen) for h in hyps}  # before any refinement
+        return hyps
+
+    def groups(*args):
+        seen["groups"] = original_groups(*args)
+        return seen["groups"]
+
+    def transfer(*args):
+        seen["transfers"].append(original_transfer(*args))
+        return seen["transfers"][-1]
+
+    def rival(*args):
+        seen["rival"] = original_rival(*args)
+        return seen["rival"]
 
     def wrapped(*args, **kwargs):
         verdict = original(*args, **kwargs)
@@ -52,6 +74,8 @@ def _observe():
 
     localizer_module.verify_place = wrapped
     places.evidence = evidence
+    places.hypotheses, places.look_alike_places = hypotheses, groups
+    places.rigid_transfer, places.find_rival = transfer, rival
     return seen
 
 
@@ -116,6 +140,116 @@ def diagnose(
                 print(_row(h, seen["fitted"], truth))
 
 
+def _twin_map(a: np.ndarray, b: np.ndarray):
+    """The world map taking what pose ``a`` sees to where pose ``b`` sees it (twin poses)."""
+    return lambda x: (x @ a[:, :3].T + a[:, 3] - b[:, 3]) @ b[:, :3]
+
+
+def _source(h, seen) -> str:
+    if h.pose is seen["best"]:
+        return "best"
+    if seen["rival"] is not None and h.pose is seen["rival"]:
+        return "rival"
+    for g, (f, _, _) in enumerate(seen["groups"]):
+        if h.feature is f:
+            return f"look-alikes {g}"
+    return "?"
+
+
+def _why_missing(j: int, truth: list, seen: dict, hyps: list, p) -> str:
+    """Why no hypothesis stands within the place radius of place ``j``: the look-alike
+    pairs whose look-alike is the twin of their point there (by the truth's twin poses),
+    and what became of the places (groups) holding them."""
+    index, best = seen["index"], seen["best"]
+    xyz = index.model.xyz
+    tol = 2 * places.TRANSFER_TOLERANCE * index.place_radius
+    maps = [_twin_map(t, truth[j]) for k, t in enumerate(truth) if k != j]
+
+    def hits(f, src, dst):  # pairs whose look-alike is the twin of their point at place j
+        near = [np.linalg.norm(m(xyz[src]) - xyz[dst], axis=1) < tol for m in maps]
+        return int(np.any(near, axis=0).sum()) if near else 0
+
+    mf, ms, mp = seen["pairs"]
+    queried = int((best.inlier_mask & index.point_repeated[seen["point"]]).sum())
+    total = hits(mf, ms, mp)
+    if total < places.TRANSFER_MIN:
+        return (f"too few look-alike pairs there: {total} of {len(mf)} pairs "
+                f"({queried} repeated inliers)")  # fmt: skip
+    line = []
+    for g, grp in enumerate(seen["groups"]):
+        n = hits(*grp)
+        if n == 0:
+            continue
+        if g >= len(seen["transfers"]):
+            line.append(f"group {g} ({n}/{len(grp[0])} there): max_places reached")
+            continue
+        fit = seen["transfers"][g]
+        made = [h for h in hyps if h.feature is grp[0]]
+        state = ("transfer failed" if fit is None else
+                 f"transfer {int(fit[2].sum())} inliers, "
+                 + ("made elsewhere" if made else "skipped: near another hypothesis"))
+        line.append(f"group {g} ({n}/{len(grp[0])} there): {state}")
+    if not line:
+        return (f"{total} pairs there but no group holds them "
+                f"({len(seen['groups'])} groups, max_places {p.max_places})")  # fmt: skip
+    return f"{total} pairs there; " + "; ".join(line)
+
+
+def diagnose_candidates(seed: int, method: str, seen: dict, summary: collections.Counter,
+                        verbose: bool) -> None:  # fmt: skip
+    """No-context photos: per place of the design, the hypothesis made within the place
+    radius and its verdict, or why none was made."""
+    scene = street_scene(replace(BENCH_STREET, seed=seed), SCENES)
+    loc = Localizer.open(scene.root, cache_dir=INDEX_CACHE)
+    intr = read_intrinsics_file(scene.intrinsics_file)
+    params = LocalizeParams(method=method)
+    for ph in scene.photos:
+        if ph.kind != "no_context":
+            continue
+        seen.pop("verdict", None)
+        seen["best"] = None
+        res = loc.localize(scene.path(ph), params, intr[ph.name])
+        truth = [_mat(t) for t in ph.places]
+        v = seen.get("verdict")
+        cands = [c for c in (v.candidates if v else [])]
+        ok = res.status == "ambiguous" and any(
+            _right(c.pose.cam_from_world, truth[ph.true_place]) for c in cands)
+        out = [f"seed {seed} {method} {ph.name}: {res.status}, true place {ph.true_place} of "
+               f"{len(truth)}: {'a candidate' if ok else 'MISSING'}"]  # fmt: skip
+        if seen["best"] is None:
+            why = f"no place check ({res.reason})"
+            out.append("    " + why)
+            summary[(method, f"missing: {why.split('(')[0].strip()}")] += not ok
+            if verbose:
+                print("\n".join(out))
+            continue
+        hyps = v.candidates + v.rejected
+        index = seen["index"]
+        for j, t in enumerate(truth):
+            centre = -t[:, :3].T @ t[:, 3]
+            near = [h for h in hyps if np.linalg.norm(h.center - centre) <= index.place_radius]
+            tag = "TRUE " if j == ph.true_place else "     "
+            if near:
+                desc = ", ".join(
+                    f"{seen['source'][id(h)]} {h.verdict}"
+                    f"{'' if _right(h.pose.cam_from_world, t) else ' (pose off)'}"
+                    for h in near)  # fmt: skip
+                why = "" if ok or j != ph.true_place else next(
+                    (f"made, {h.verdict}" for h in near if h.verdict != "candidate"),
+                    "made, pose off")  # fmt: skip
+            else:
+                desc = _why_missing(j, truth, seen, hyps, params)
+                why = desc.split(":")[0].split(";")[-1].strip() if j == ph.true_place else ""
+                if "group" in desc and j == ph.true_place:
+                    why = desc.split(": ")[-1]
+            out.append(f"    {tag}place {j}: {desc}")
+            if j == ph.true_place and not ok:
+                summary[(method, f"missing: {why}")] += 1
+        summary[(method, "true place a candidate")] += ok
+        if verbose:
+            print("\n".join(out))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -128,7 +262,10 @@ def main() -> None:
     seen = _observe()
     for seed in a.seeds:
         for m in a.methods:
-            diagnose(seed, m, a.kind, seen, summary, not a.quiet)
+            if a.kind == "no_context":
+                diagnose_candidates(seed, m, seen, summary, not a.quiet)
+            else:
+                diagnose(seed, m, a.kind, seen, summary, not a.quiet)
     for k, n in sorted(summary.items()):
         print(f"{k[0]:8s} {k[1]:50s} {n}")
 

@@ -165,20 +165,19 @@ def find_rival(
     return PoseEstimate(pose.cam_from_world, pose.intrinsics, mask, pose.focal_estimated)
 
 
-def look_alike_places(
+def look_alike_pairs(
     index: LocIndex, desc: np.ndarray, feature: np.ndarray, point: np.ndarray,
     best: PoseEstimate, p: LocalizeParams,
-) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:  # fmt: skip
-    """(features, their points, the look-alike points) at each other place where the best
-    pose's inliers on repeated structure have look-alikes: model views among each feature's
-    ``NEIGHBOURS`` nearest, of points farther than the place radius, within the look-alike
-    distance of ``repetition.py`` or as close as the ratio test could not tell apart
-    (≤ d₁ / τ). A place: the clusters within the place radius of the cluster seeing most
-    look-alikes, most voted first, at most ``max_places`` − 1 of them."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """(features, their points, the look-alike points) of the best pose's inliers on
+    repeated structure: model views among each feature's ``NEIGHBOURS`` nearest, of points
+    farther than the place radius, within the look-alike distance of ``repetition.py`` or as
+    close as the ratio test could not tell apart (≤ d₁ / τ)."""
+    none = (np.zeros(0, np.int64),) * 3
     inl = best.inlier_mask & index.point_repeated[point]
     f, pt = feature[inl], point[inl]
     if len(f) < TRANSFER_MIN:
-        return []
+        return none
     pick = np.linspace(0, len(f) - 1, min(len(f), LOOK_ALIKE_QUERIES)).astype(int)
     f, pt = f[pick], pt[pick]
     k = min(NEIGHBOURS, len(index.descriptors))
@@ -190,7 +189,17 @@ def look_alike_places(
     close = dist <= np.maximum(MAX_DISTANCE, dist[:, :1] / p.tau)
     rows, cols = np.nonzero(far & close & (idx >= 0))
     pairs = np.unique(np.stack([f[rows], pt[rows], other[rows, cols]], 1), axis=0)
-    mf, ms, mp = pairs.T if len(pairs) else (np.zeros(0, np.int64),) * 3
+    return tuple(pairs.T) if len(pairs) else none
+
+
+def look_alike_places(
+    index: LocIndex, desc: np.ndarray, feature: np.ndarray, point: np.ndarray,
+    best: PoseEstimate, p: LocalizeParams,
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:  # fmt: skip
+    """The look-alike pairs (:func:`look_alike_pairs`) at each other place where they stand.
+    A place: the clusters within the place radius of the cluster seeing most look-alikes,
+    most voted first, at most ``max_places`` − 1 of them."""
+    mf, ms, mp = look_alike_pairs(index, desc, feature, point, best, p)
     clusters, owner = gather(index.point_clusters, index.point_cluster_start, mp)
     centers = index.cluster_centers
     taken = [projection_center(best.cam_from_world)]
