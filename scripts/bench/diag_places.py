@@ -39,21 +39,27 @@ def _observe():
     original_groups, original_transfer = places.look_alike_places, places.rigid_transfer
     original_rival, original_hypotheses = places.find_rival, places.hypotheses
 
+    original_pairs = places.look_alike_pairs
+
     def hypotheses(index, photo_xy, desc, feature, point, best, *args):
         seen["groups"], seen["transfers"], seen["best"] = [], [], best
-        seen["pairs"] = places.look_alike_pairs(index, desc, feature, point, best, args[-1])
-        seen["index"], seen["point"] = index, point
+        seen["index"], seen["pairs"] = index, (np.zeros(0, np.int64),) * 3
         hyps = original_hypotheses(index, photo_xy, desc, feature, point, best, *args)
         seen["source"] = {id(h): _source(h, seen) for h in hyps}  # before any refinement
         return hyps
+
+    def pairs(*args):
+        seen["pairs"] = original_pairs(*args)
+        return seen["pairs"]
 
     def groups(*args):
         seen["groups"] = original_groups(*args)
         return seen["groups"]
 
-    def transfer(*args):
-        seen["transfers"].append(original_transfer(*args))
-        return seen["transfers"][-1]
+    def transfer(src, dst, *args):
+        fit = original_transfer(src, dst, *args)
+        seen["transfers"].append((src, dst, fit))
+        return fit
 
     def rival(*args):
         seen["rival"] = original_rival(*args)
@@ -76,6 +82,7 @@ def _observe():
     places.evidence = evidence
     places.hypotheses, places.look_alike_places = hypotheses, groups
     places.rigid_transfer, places.find_rival = transfer, rival
+    places.look_alike_pairs = pairs
     return seen
 
 
@@ -160,38 +167,38 @@ def _why_missing(j: int, truth: list, seen: dict, hyps: list, p) -> str:
     """Why no hypothesis stands within the place radius of place ``j``: the look-alike
     pairs whose look-alike is the twin of their point there (by the truth's twin poses),
     and what became of the places (groups) holding them."""
-    index, best = seen["index"], seen["best"]
+    index = seen["index"]
     xyz = index.model.xyz
     tol = 2 * places.TRANSFER_TOLERANCE * index.place_radius
     maps = [_twin_map(t, truth[j]) for k, t in enumerate(truth) if k != j]
 
-    def hits(f, src, dst):  # pairs whose look-alike is the twin of their point at place j
-        near = [np.linalg.norm(m(xyz[src]) - xyz[dst], axis=1) < tol for m in maps]
-        return int(np.any(near, axis=0).sum()) if near else 0
+    def there(a, b):  # pairs (a → b) whose look-alike b is the twin of a at place j
+        near = [np.linalg.norm(m(a) - b, axis=1) < tol for m in maps]
+        return np.any(near, axis=0) if near else np.zeros(len(a), dtype=bool)
 
     mf, ms, mp = seen["pairs"]
-    queried = int((best.inlier_mask & index.point_repeated[seen["point"]]).sum())
-    total = hits(mf, ms, mp)
+    total = int(there(xyz[ms], xyz[mp]).sum())
     if total < places.TRANSFER_MIN:
         return (f"too few look-alike pairs there: {total} of {len(mf)} pairs "
-                f"({queried} repeated inliers)")  # fmt: skip
+                f"({len(np.unique(mf))} features)")  # fmt: skip
     line = []
     for g, grp in enumerate(seen["groups"]):
-        n = hits(*grp)
-        if n == 0:
+        n = int(there(xyz[grp[1]], xyz[grp[2]]).sum())
+        if n:
+            line.append(f"group {g} has {n}/{len(grp[0])}")
+    for a, b, fit in seen["transfers"]:
+        hit = there(a, b)
+        if not hit.any():
             continue
-        if g >= len(seen["transfers"]):
-            line.append(f"group {g} ({n}/{len(grp[0])} there): max_places reached")
-            continue
-        fit = seen["transfers"][g]
-        made = [h for h in hyps if h.feature is grp[0]]
-        state = ("transfer failed" if fit is None else
-                 f"transfer {int(fit[2].sum())} inliers, "
-                 + ("made elsewhere" if made else "skipped: near another hypothesis"))
-        line.append(f"group {g} ({n}/{len(grp[0])} there): {state}")
-    if not line:
-        return (f"{total} pairs there but no group holds them "
-                f"({len(seen['groups'])} groups, max_places {p.max_places})")  # fmt: skip
+        if fit is None:
+            line.append(f"map on {len(a)} pairs ({hit.sum()} there): failed")
+        else:
+            agree = fit[2]
+            where = "made elsewhere" if (hit & agree).sum() * 2 < agree.sum() else "skipped"
+            line.append(f"map on {len(a)} pairs ({hit.sum()} there): {agree.sum()} agree, "
+                        f"{(hit & agree).sum()} of them there: {where}")  # fmt: skip
+    if len(seen["groups"]) >= p.max_places - 1 or len(hyps) >= p.max_places:
+        line.append("max_places reached")
     return f"{total} pairs there; " + "; ".join(line)
 
 
@@ -213,7 +220,8 @@ def diagnose_candidates(seed: int, method: str, seen: dict, summary: collections
         v = seen.get("verdict")
         cands = [c for c in (v.candidates if v else [])]
         ok = res.status == "ambiguous" and any(
-            _right(c.pose.cam_from_world, truth[ph.true_place]) for c in cands)
+            _right(c.pose.cam_from_world, truth[ph.true_place]) for c in cands
+        )
         out = [f"seed {seed} {method} {ph.name}: {res.status}, true place {ph.true_place} of "
                f"{len(truth)}: {'a candidate' if ok else 'MISSING'}"]  # fmt: skip
         if seen["best"] is None:
@@ -239,9 +247,7 @@ def diagnose_candidates(seed: int, method: str, seen: dict, summary: collections
                     "made, pose off")  # fmt: skip
             else:
                 desc = _why_missing(j, truth, seen, hyps, params)
-                why = desc.split(":")[0].split(";")[-1].strip() if j == ph.true_place else ""
-                if "group" in desc and j == ph.true_place:
-                    why = desc.split(": ")[-1]
+                why = desc.split(":")[0] if "too few" in desc else desc.split(": ")[-1]
             out.append(f"    {tag}place {j}: {desc}")
             if j == ph.true_place and not ok:
                 summary[(method, f"missing: {why}")] += 1

@@ -1,8 +1,9 @@
 """The place check: never a silent wrong camera at a reused facade, nor from a weak pose.
 
 *Hypotheses* are every place the photo may show: the method's best pose; the best pose on
-the matches it leaves out; and one pose per place where the look-alikes of its inliers on
-repeated structure stand (:func:`look_alike_places`). Each is verified by guided matching
+the matches it leaves out; and one pose per place where the look-alikes of its matches on
+repeated structure stand, its inliers and its guided matches (:func:`look_alike_places`).
+Each is verified by guided matching
 (``guided.py``): support on unique and on repeated structure, against what chance gives.
 
 *Decision*, at false-alarm rate α (``verify_alpha``) per photo. Each of the 2H positive
@@ -50,6 +51,8 @@ from cwloc.nn import gather
 from cwloc.params import LocalizeParams
 from cwloc.verify.guided import (
     Evidence,
+    GuidedMatches,
+    Prediction,
     claim_around,
     evidence,
     guided_matches,
@@ -71,7 +74,8 @@ CLAIM_CELL = 3.0  # measured on the realistic streets (BENCH_STREET seeds 0-4, c
 # at 1 a twin kept unique support from its unflagged points on the photo's reused facade
 # (global wrote a no-context photo 9 m off, turned 180°, seed 1); at 3 no wrong pose, for 5
 # of cw's 110 context photos (ambiguous instead)
-LOOK_ALIKE_QUERIES = 64  # repeated inliers whose look-alikes are searched (evenly sampled)
+LOOK_ALIKE_QUERIES = 64  # matches on repeated structure whose look-alikes are searched
+# (evenly sampled from the best pose's inliers, then its guided matches)
 TRANSFER_MIN = 4  # look-alike pairs a rigid map between two places needs (3 fix it)
 TRANSFER_TOLERANCE = 0.05  # × the place radius: a look-alike pair agrees with the map
 TRANSFER_TRIALS = 200  # RANSAC samples of the rigid map
@@ -95,6 +99,7 @@ class Candidate:
     point: np.ndarray  # model point per match
     unique: np.ndarray  # (P,) bool view of ``LocIndex.point_repeated`` negated
     evidence: Evidence | None = None
+    guided: tuple[Prediction, GuidedMatches] | None = None  # see :func:`guide`
     log10_ruled_out: float = 0.0  # log10 P(support this low if the photo showed this place)
     verdict: str = ""  # reported | candidate | ruled out | not beyond chance
 
@@ -166,16 +171,21 @@ def find_rival(
 
 
 def look_alike_pairs(
-    index: LocIndex, desc: np.ndarray, feature: np.ndarray, point: np.ndarray,
-    best: PoseEstimate, p: LocalizeParams,
+    index: LocIndex, desc: np.ndarray, best: Candidate, photo_xy: np.ndarray,
+    p: LocalizeParams,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-    """(features, their points, the look-alike points) of the best pose's inliers on
-    repeated structure: model views among each feature's ``NEIGHBOURS`` nearest, of points
-    farther than the place radius, within the look-alike distance of ``repetition.py`` or as
-    close as the ratio test could not tell apart (≤ d₁ / τ)."""
+    """(features, their points, the look-alike points) of the best pose's matches on
+    repeated structure, its inliers and its guided matches (:func:`guide`: the model holds
+    a reused facade's points at each place only where its cameras saw them, so the few
+    inliers rarely have twins at every place): model views among each feature's
+    ``NEIGHBOURS`` nearest, of points farther than the place radius, within the look-alike
+    distance of ``repetition.py`` or as close as the ratio test could not tell apart
+    (≤ d₁ / τ)."""
     none = (np.zeros(0, np.int64),) * 3
-    inl = best.inlier_mask & index.point_repeated[point]
-    f, pt = feature[inl], point[inl]
+    pred, found = guide(index, best, photo_xy, desc, p)
+    f = np.r_[best.feature[best.inliers], found.feature[found.found]]
+    pt = np.r_[best.point[best.inliers], pred.points[found.found]]
+    f, pt = f[index.point_repeated[pt]], pt[index.point_repeated[pt]]
     if len(f) < TRANSFER_MIN:
         return none
     pick = np.linspace(0, len(f) - 1, min(len(f), LOOK_ALIKE_QUERIES)).astype(int)
@@ -193,16 +203,16 @@ def look_alike_pairs(
 
 
 def look_alike_places(
-    index: LocIndex, desc: np.ndarray, feature: np.ndarray, point: np.ndarray,
-    best: PoseEstimate, p: LocalizeParams,
+    index: LocIndex, desc: np.ndarray, best: Candidate, photo_xy: np.ndarray,
+    p: LocalizeParams,
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:  # fmt: skip
     """The look-alike pairs (:func:`look_alike_pairs`) at each other place where they stand.
     A place: the clusters within the place radius of the cluster seeing most look-alikes,
     most voted first, at most ``max_places`` − 1 of them."""
-    mf, ms, mp = look_alike_pairs(index, desc, feature, point, best, p)
+    mf, ms, mp = look_alike_pairs(index, desc, best, photo_xy, p)
     clusters, owner = gather(index.point_clusters, index.point_cluster_start, mp)
     centers = index.cluster_centers
-    taken = [projection_center(best.cam_from_world)]
+    taken = [best.center]
     left = np.ones(len(mf), dtype=bool)
     places = []
     while len(places) < p.max_places - 1 and left.any():
@@ -265,15 +275,17 @@ def hypotheses(
     points to their look-alikes (how a reused facade stands at the other place)."""
     unique = ~index.point_repeated
     out = [Candidate(best, feature, point, unique)]
+    first = out[0]
     xy, xyz = photo_xy[feature], index.model.xyz[point]
     rival = find_rival(index, xy, xyz, best, camera, estimate_focal, p)
     if rival is not None:
         out.append(Candidate(rival, feature, point, unique))
     tolerance = TRANSFER_TOLERANCE * index.place_radius
-    for f, src, dst in look_alike_places(index, desc, feature, point, best, p):
+    model_xyz = index.model.xyz
+    for f, src, dst in look_alike_places(index, desc, first, photo_xy, p):
         if len(out) >= p.max_places:
             break
-        fit = rigid_transfer(index.model.xyz[src], index.model.xyz[dst], tolerance, p.seed)
+        fit = rigid_transfer(model_xyz[src], model_xyz[dst], tolerance, p.seed)
         if fit is None:
             continue
         rot, shift, _ = fit
@@ -283,12 +295,26 @@ def hypotheses(
         center = projection_center(cam_from_world)
         if min(np.linalg.norm(c.center - center) for c in out) <= index.place_radius:
             continue
-        err = reprojection_errors(cam_from_world, best.intrinsics, photo_xy[f],
-                                  index.model.xyz[dst])  # fmt: skip
+        err = reprojection_errors(cam_from_world, best.intrinsics, photo_xy[f], model_xyz[dst])
         pose = PoseEstimate(cam_from_world, best.intrinsics, err < p.max_error,
                             best.focal_estimated)  # fmt: skip
         out.append(Candidate(pose, f, dst, unique))
     return out
+
+
+def guide(
+    index: LocIndex, h: Candidate, photo_xy: np.ndarray, desc: np.ndarray, p: LocalizeParams
+) -> tuple[Prediction, GuidedMatches]:  # fmt: skip
+    """The points ``h`` predicts visible and their guided matches to the photo's features
+    that are not its inliers' (``guided.py``), computed once per hypothesis: the best
+    pose's serve its look-alikes' search too."""
+    if h.guided is None:
+        pred = predict(index, h.pose.cam_from_world, h.pose.intrinsics, p)
+        usable = np.setdiff1d(np.arange(len(photo_xy)), h.feature[h.inliers])
+        desc8 = desc.astype(np.uint8)  # the photo's SIFT as extracted (uint8, like the model's)
+        measure_chance(index, pred, desc8, usable, p)
+        h.guided = (pred, guided_matches(index, pred, photo_xy, desc8, usable, p))
+    return h.guided
 
 
 def refine_on_guided(
@@ -328,13 +354,8 @@ def verify_place(
         return Verdict("localized", [first])
     hyps = hypotheses(index, photo_xy, desc, feature, point, best, camera, estimate_focal, p)
     preds, matches = [], []
-    everything = np.arange(len(photo_xy))
-    desc8 = desc.astype(np.uint8)  # the photo's SIFT as extracted (uint8, like the model's)
     for h in hyps:
-        pred = predict(index, h.pose.cam_from_world, h.pose.intrinsics, p)
-        usable = np.setdiff1d(everything, h.feature[h.inliers])
-        measure_chance(index, pred, desc8, usable, p)
-        found = guided_matches(index, pred, photo_xy, desc8, usable, p)
+        pred, found = guide(index, h, photo_xy, desc, p)
         matches.append(found)
         anchors = np.r_[h.feature[h.inliers], found.repeated_features]
         around = claim_around(anchors, photo_xy, CLAIM_CELL * p.verify_radius, CLAIM_COUNT)
