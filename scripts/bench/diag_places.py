@@ -7,6 +7,13 @@ inliers counted too (the bound a held-out verification could reach).
 
     PYTHONPATH=scripts .venv/bin/python -m bench.diag_places --seeds 0 1 2 3 4
 
+``--kind no_context``: for each photo of a reused facade alone, per place of its design
+(the truth's twin poses), the hypothesis made within the place radius (best pose, rival or
+look-alikes) and its verdict; or why none was made: no place check (the method's pose
+had too few inliers), too few look-alike pairs whose look-alike is the twin of their point
+there, or what became of the rigid maps fitted to them (failed, made elsewhere, skipped
+near another hypothesis, ``max_places`` reached).
+
 Only the seeds the place check's constants are chosen on (0-4) should be diagnosed."""
 
 from __future__ import annotations
