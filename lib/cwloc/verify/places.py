@@ -132,7 +132,7 @@ HOLE_RADIUS = 6.0  # × verify_radius: another place predicts points this near a
 # (replayed decisions, 4 methods), context correct min/median/max: cw 36/45/55 -> 41/45/64
 # %, global 45/50/50 -> 27/45/64 %, p2f 41/50/64 -> 27/45/55 %, vfgf 36/45/55 -> 27/45/55 %;
 # 0 wrong poses and 0 negatives on seeds 0-11 (main: 8 and 4 on seeds 5-11). The folds
-# without them localized 5-9 negatives per method on held-out seeds 5-6.
+# without them localized 3-5 negatives per method on held-out seeds 5-6.
 
 
 @dataclass(eq=False)
