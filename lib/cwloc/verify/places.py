@@ -131,9 +131,9 @@ HOLE_RADIUS = 6.0  # × verify_radius: another place predicts points this near a
 # cells, not fitted. Found on held-out seed 7's p023: the twin's 22 "unique" matches lie
 # where the true place predicts no point (the model lacks that copy of the facade)
 # These three with the held-out folds, offline on the captured matches of seeds 0-4
-# (replayed decisions, 4 methods), context correct min/median/max: cw 36/45/55 -> 45/50/64
-# %, global 45/50/50 -> 32/50/68 %, p2f 41/50/64 -> 32/50/55 %, vfgf 36/45/55 -> 36/50/59 %;
-# 0 wrong poses and 0 negatives on seeds 0-11 (main: 8 and 4 on seeds 5-11). The folds
+# (replayed decisions, 4 methods), context correct min/median/max: cw 36/45/55 -> 36/50/55
+# %, global 45/50/50 -> 32/45/50 %, p2f 41/50/64 -> 41/50/50 %, vfgf 36/45/55 -> 41/50/50 %;
+# 0 wrong poses and 0 negatives on seeds 0-11 (c504cd3: 8 and 4 on seeds 5-11). The folds
 # without them localized 3-5 negatives per method on held-out seeds 5-6.
 
 
