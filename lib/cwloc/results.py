@@ -154,17 +154,13 @@ def pose_from_json(doc: dict) -> np.ndarray:
 
 def evidence_summary(candidate: dict) -> str:
     """One line of a candidate place's guided-matching evidence: support / predicted points,
-    the support chance would give and the p-value, on unique and on repeated structure; on
-    unique structure also the photo cells supported, the count the decision tests."""
+    the support chance would give and the p-value, on unique and on repeated structure."""
     parts = []
     for kind in ("unique", "repeated"):
         e = candidate.get(kind)
         if e:
-            cells = (f"; cells {e['regions_supported']}/{e['regions']}, p 1e"
-                     f"{e['log10_p_regions']:.0f}" if kind == "unique" and e.get("regions")
-                     else "")  # fmt: skip
             parts.append(f"{kind} {e['support']}/{e['predicted']} (chance {e['expected']:.1f}, "
-                         f"p 1e{e['log10_p']:.0f}{cells})")  # fmt: skip
+                         f"p 1e{e['log10_p']:.0f})")  # fmt: skip
     return ", ".join(parts) or "no evidence"
 
 

@@ -77,8 +77,8 @@ def _observe():
         seen["verdict"] = verdict
         return verdict
 
-    def evidence(index, pred, matches, fitted, claimed, *cells_and_looked):
-        ev = original_evidence(index, pred, matches, fitted, claimed, *cells_and_looked)
+    def evidence(index, pred, matches, fitted, claimed):
+        ev = original_evidence(index, pred, matches, fitted, claimed)
         keep = ~np.isin(pred.points, fitted)
         found = matches.found[keep] & ~index.point_repeated[pred.points[keep]]
         lost = int((found & np.isin(matches.feature[keep], claimed)).sum())
@@ -103,8 +103,7 @@ def _row(h, fitted: dict, truth_places) -> str:
     at = [j for j, t in enumerate(truth_places) if _right(h.pose.cam_from_world, t)]
     return (f"    {h.verdict or '-':18s} place {at[0] if at else '?'} inl {h.num_inliers:4d} "
             f"uniq-inl {c:3d} | U {u.support}/{u.found}/{n} claimed {lost} exp {u.expected:.1f} "
-            f"log10p {u.log10_p:6.1f} (with inliers {bound:6.1f}) cells {u.regions_supported}/"
-            f"{u.regions} log10p {u.log10_p_regions:6.1f} | R {r.found}/{r.predicted} "
+            f"log10p {u.log10_p:6.1f} (with inliers {bound:6.1f}) | R {r.found}/{r.predicted} "
             f"log10p {r.log10_p:6.1f} | ruled_out {h.log10_ruled_out:6.1f} "
             f"explains {places.explains_its_unique(h)}")  # fmt: skip
 
@@ -139,7 +138,7 @@ def diagnose(
         hyps = v.candidates + v.rejected
         level = v.level
         has_true = any(_right(h.pose.cam_from_world, _mat(p.pose)) for h in v.candidates)
-        decided = [h for h in hyps if h.evidence.unique.log10_p_regions <= level]
+        decided = [h for h in hyps if h.evidence.unique.log10_p <= level]
         explains = [h for h in decided if places.explains_its_unique(h)]
         if not decided:
             branch = "a: no unique p beyond level"

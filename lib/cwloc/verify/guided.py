@@ -21,14 +21,6 @@ by chance with p_i = 1 − (1 − q)^m_i. The count of chance matches is then Po
 and its tail beyond the mean is bounded by the binomial's with p = mean p_i (Hoeffding
 1956, Theorem 4): ``p_value`` = P(Bin(n, p̄) ≥ k) bounds the chance of support this strong.
 
-*Regions*: matches of one image patch are not independent evidence (a reused facade's
-strip, a look-alike sign). With a cell side, support is also counted per photo cell of the
-predicted projections: a cell is supported when it holds counted support, which chance
-gives with p_c = 1 − Π (1 − p_i) over its predicted points (exact for independent points,
-an upper bound when they are positively associated: Harris's inequality), and
-``log10_p_regions`` = P(Bin(R, p̄_c) ≥ K), the same Hoeffding bound, for K supported of R
-cells: cells, not points, are the independent units.
-
 Support is counted apart on points the model repeats at another place
 (``LocIndex.point_repeated``) and on the others ("unique"): at a reused facade both twins
 explain the repeated points, only the true place explains the unique ones. *Negative
@@ -90,10 +82,6 @@ class Support:
     support: int  # of those, counted: on unique structure, by features no other place claims
     expected: float  # matches chance would give: Σ p_i
     log10_p: float  # log10 P(chance gives ≥ support), the binomial bound (module docstring)
-    regions: int = 0  # photo cells holding predicted points
-    regions_supported: int = 0  # of those, holding counted support
-    regions_expected: float = 0.0  # Σ over regions of 1 − Π (1 − p_i)
-    log10_p_regions: float = 0.0  # log10 P(chance supports ≥ that many regions)
 
     @property
     def rate(self) -> float:
@@ -112,10 +100,6 @@ class Support:
             "expected": round(self.expected, 3),
             "p_value": 10**self.log10_p,
             "log10_p": round(self.log10_p, 2),
-            "regions": self.regions,
-            "regions_supported": self.regions_supported,
-            "regions_expected": round(self.regions_expected, 3),
-            "log10_p_regions": round(self.log10_p_regions, 2),
         }
 
 
@@ -241,14 +225,6 @@ def guided_matches(
     return GuidedMatches(feature >= 0, feature, repeated, within)
 
 
-def predicted_near(xy: np.ndarray, uv: np.ndarray, radius: float) -> np.ndarray:
-    """Whether each photo position ``xy`` has a predicted projection ``uv`` within
-    ``radius`` pixels."""
-    near = np.zeros(len(xy), dtype=bool)
-    near[_pairs(xy, uv, radius)[0]] = True
-    return near
-
-
 def claim_around(
     anchors: np.ndarray, photo_xy: np.ndarray, cell: float, count: int
 ) -> np.ndarray:  # fmt: skip
@@ -291,17 +267,15 @@ def measure_chance(
 
 def evidence(
     index: LocIndex, pred: Prediction, matches: GuidedMatches, fitted: np.ndarray,
-    others_claimed: np.ndarray, region: float = 0.0, looked: np.ndarray | None = None,
+    others_claimed: np.ndarray,
 ) -> Evidence:  # fmt: skip
     """Support on unique and on repeated structure, the points in ``fitted`` (the pose's
     inliers) left out. On unique structure only *exclusive* matches count: their feature is
     not in ``others_claimed`` (accepted for another place's points, see
     :func:`claim_around`) and most predicted points within ``NEIGHBOURHOOD`` × the place
-    radius are unique too, and, given ``looked``, it is one of those (a match where another
-    place predicts points). These catch structure the model repeats although its flag
-    missed it (an unflagged point amid a reused facade); they only remove matches, so the
-    bound still holds. ``region`` > 0: the photo cells' side of the region count (module
-    docstring)."""
+    radius are unique too. Both catch structure the model repeats although its flag missed
+    it (an unflagged point amid a reused facade); both only remove matches, so the bound
+    still holds."""
     keep = ~np.isin(pred.points, fitted)
     found = matches.found[keep]
     repeated = index.point_repeated[pred.points[keep]]
@@ -310,15 +284,11 @@ def evidence(
     if len(amid):
         share = _repeated_share(index, pred.points, pred.points[keep][amid])
         exclusive[amid[share >= 0.5]] = False
-    if looked is not None:
-        exclusive &= looked[keep]
     p_i = 1.0 - (1.0 - pred.chance) ** matches.within[keep]
-    cells = np.floor(pred.uv[keep] / region).astype(np.int64) if region > 0 else None
-    kinds = [
-        _support(found[kind], counted[kind], p_i[kind], None if cells is None else cells[kind])
-        for kind, counted in ((~repeated, exclusive), (repeated, found))
-    ]
-    return Evidence(*kinds)
+    return Evidence(
+        _support(found[~repeated], exclusive[~repeated], p_i[~repeated]),
+        _support(found[repeated], found[repeated], p_i[repeated]),
+    )
 
 
 def _repeated_share(index: LocIndex, around: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -340,20 +310,9 @@ def _repeated_share(index: LocIndex, around: np.ndarray, points: np.ndarray) -> 
     return near_repeated / np.maximum(near_total, 1)
 
 
-def _support(
-    found: np.ndarray, counted: np.ndarray, p_i: np.ndarray, cells: np.ndarray | None
-) -> Support:  # fmt: skip
+def _support(found: np.ndarray, counted: np.ndarray, p_i: np.ndarray) -> Support:
     n, k = len(found), int(counted.sum())
     expected = float(p_i.sum())
-    s = Support(n, int(found.sum()), k, expected, log10_binom_sf(k, n, expected / n) if n else 0.0)
-    s.log10_p_regions = s.log10_p
-    if cells is not None and n:
-        keys, inverse = np.unique(cells, axis=0, return_inverse=True)
-        inverse = inverse.ravel()
-        miss = np.bincount(inverse, np.log1p(-np.minimum(p_i, 1 - 1e-12)), len(keys))
-        p_c = -np.expm1(miss)
-        hit = np.bincount(inverse, counted, len(keys)) > 0
-        s.regions, s.regions_supported = len(keys), int(hit.sum())
-        s.regions_expected = float(p_c.sum())
-        s.log10_p_regions = log10_binom_sf(s.regions_supported, s.regions, p_c.mean())
-    return s
+    return Support(
+        n, int(found.sum()), k, expected, log10_binom_sf(k, n, expected / n) if n else 0.0
+    )

@@ -6,30 +6,18 @@ repeated structure stand, its inliers and its guided matches (:func:`look_alike_
 Each is verified by guided matching
 (``guided.py``): support on unique and on repeated structure, against what chance gives.
 
-*Held-out verification*: a pose's own inliers agree with it by construction and are left
-out of its evidence, so a place whose unique structure lies mostly among its inliers
-cannot pass. When the decision on all the matches reports no pose, the matched photo
-features are split at random in two halves; in each *fold* the hypotheses are fitted to
-one half's matches only (RANSAC, rival, look-alikes) and the other half's matches, which
-that fit never saw, count as evidence like any predicted point (the guided matching
-re-finds them). A fold whose pose fails or stands at another place is dropped; the first
-fold that reports a pose decides, else the verdict on all the matches stands.
-
 *Decision*, at false-alarm rate α (``verify_alpha``) per photo. Each of the 2H positive
-tests of a decision (H hypotheses; unique and repeated structure) is made at α / 2HF, with
-F = ``FOLD_TESTS`` = 3 whatever ran (all the matches and the two folds): by Bonferroni, the
-chance that a pose whose support chance explains passes any test of any of them is at most
-α, however the data chose which ran. This bounds chance, not look-alikes: structure the
-model repeats without knowing it (a copy it lacks) is what the three rules below guard.
+tests (H hypotheses; unique and repeated structure) is made at α / 2H: by Bonferroni, the
+chance that a pose whose support chance explains passes any of them is at most α.
 
 - No hypothesis supported beyond chance: ``not_localized`` (a weak or wrong pose).
 - The *decided* place: the one whose unique structure is found beyond chance, the
   strongest by p-value. It is reported when every other supported place is *ruled out*:
-  by its positive evidence, relative (its p-value ≤ α / 2HF × the other place's own
+  by its positive evidence, relative (its p-value ≤ α / 2H × the other place's own
   unique-support p-value: a reused facade's points the model holds at one copy only leak
   unique support to a twin, so the decided place must beat the other's as well as chance),
   or by negative evidence: the unique points the other place predicts are found improbably
-  less often than at the decided place's rate (log10 P ≤ log10 α / 2HF,
+  less often than at the decided place's rate (log10 P ≤ log10 α / 2H,
   ``guided.Support.log10_ruled_out``). A place not ruled out makes the photo
   ``ambiguous``, with every such place a candidate.
 - A place decides only when it finds its own unique points at a rate its repeated points
@@ -37,20 +25,6 @@ model repeats without knowing it (a copy it lacks) is what the three rules below
   reused facade finds most of that facade's points but only its chance share of the unique
   surroundings it predicts, and a few unflagged points of the facade can still carry its
   unique-support p-value past the level.
-- *Regions, not points*: the unique test counts photo cells (side ``REGION_CELL`` ×
-  ``verify_radius``) holding support, each with the chance 1 − Π (1 − p_i) of its predicted
-  points, not points (``guided.Support.log10_p_regions``): matches of one patch are not
-  independent evidence, and a strip of a reused facade whose other copy the model lacks
-  is a few cells however many points it holds.
-- *Matches that do not discriminate*: a place's unique match counts against another
-  supported place only where that place predicts model points too (within ``HOLE_RADIUS``
-  × ``verify_radius`` of the match): where the other place's model has a hole (the copy of a
-  reused facade it lacks), the match says nothing about which of the two the photo shows.
-- A place decides only when it also explains the view as a whole
-  (``explains_its_unique``): its repeated points are found at a rate its unique points make
-  plausible (``VIEW_RATE_SHARE``). A pose fitted to a look-alike patch (a sign or a wall of
-  another street: a negative) finds that patch's surroundings, unique points, but not the
-  facade around it.
 - No unique support anywhere: ``ambiguous``, the candidates every place whose repeated
   structure is found beyond chance and not ruled out (its unique points at
   ``UNIQUE_RATE_SHARE`` × the rate the best place's repeated points are found: the share
@@ -84,7 +58,6 @@ from cwloc.verify.guided import (
     guided_matches,
     measure_chance,
     predict,
-    predicted_near,
 )
 from cwloc.verify.pose import (
     MIN_INLIER_RATIO,
@@ -94,7 +67,6 @@ from cwloc.verify.pose import (
     reprojection_errors,
 )
 
-FOLD_TESTS = 3  # the decisions a photo may run: all the matches, two held-out folds
 CLAIM_COUNT = 3  # a place claims the features with this many of its inliers and repeated
 # matches in the 3 × 3 cells of side CLAIM_CELL × verify_radius around them (see
 # guided.claim_around)
@@ -116,25 +88,6 @@ TRANSFER_TRIALS = 200  # RANSAC samples of the rigid map
 # A true place failing this test is left a candidate (ambiguous), never reported wrongly.
 UNIQUE_RATE_SHARE = 0.25
 SELF_LEVEL = -3.0
-# Its repeated points, found at VIEW_RATE_SHARE × the rate of its unique points, are not
-# improbably few either (log10 P > SELF_LEVEL): the photo shows the place's predicted view
-# as a whole. Found on held-out seed 5, whose negatives global and p2f localized (19 of 313
-# unique points found, 2 of 251 repeated). At 1 the tests' street (tests/engine
-# test_ambiguity) lost q1, a reused facade with context beside it; at 0.5 it is localized,
-# and seeds 0-11 still have no wrong pose and no negative localized (below).
-VIEW_RATE_SHARE = 0.5
-REGION_CELL = 3.0  # × verify_radius: the unique test's photo cells (guided.Support); the
-# claim grid's cell (CLAIM_CELL), not fitted. At 2, held-out seed 10's context photo p003
-# (cw, global) was still written at its twin across the street: its 21 unique matches fill
-# 10 cells of 16 px, 5 of 24 px
-HOLE_RADIUS = 6.0  # × verify_radius: another place predicts points this near a match; two
-# cells, not fitted. Found on held-out seed 7's p023: the twin's 22 "unique" matches lie
-# where the true place predicts no point (the model lacks that copy of the facade)
-# These three with the held-out folds, offline on the captured matches of seeds 0-4
-# (replayed decisions, 4 methods), context correct min/median/max: cw 36/45/55 -> 36/50/55
-# %, global 45/50/50 -> 32/45/50 %, p2f 41/50/64 -> 41/50/50 %, vfgf 36/45/55 -> 41/50/50 %;
-# 0 wrong poses and 0 negatives on seeds 0-11 (c504cd3: 8 and 4 on seeds 5-11). The folds
-# without them localized 3-5 negatives per method on held-out seeds 5-6.
 
 
 @dataclass(eq=False)
@@ -187,10 +140,10 @@ class Verdict:
 
     status: str  # localized | ambiguous | not_localized
     candidates: list[Candidate]
-    margin: float = 0.0  # decades by which the deciding p-value passed α / 2HF (inf: p = 0)
+    margin: float = 0.0  # decades by which the deciding p-value passed α / 2H (inf: p = 0)
     rejected: list[Candidate] = field(default_factory=list)  # hypotheses ruled out
     reason: str = ""
-    level: float = 0.0  # log10 α / 2HF, the level every p-value was tested at
+    level: float = 0.0  # log10 α / 2H, the level every p-value was tested at
 
 
 def find_rival(
@@ -383,35 +336,11 @@ def refine_on_guided(
 
 def explains_its_unique(h: Candidate) -> bool:
     """Whether the place finds its unique points at a rate its repeated points make
-    plausible, and its repeated points at a rate its unique points make plausible (module
-    docstring; the constants above)."""
+    plausible (module docstring; the constants above)."""
     u, r = h.evidence.unique, h.evidence.repeated
     if not u.predicted or not r.predicted:
         return True
-    return (u.log10_ruled_out(UNIQUE_RATE_SHARE * r.rate) > SELF_LEVEL
-            and r.log10_ruled_out(VIEW_RATE_SHARE * u.rate) > SELF_LEVEL)  # fmt: skip
-
-
-def held_out_folds(
-    index: LocIndex, photo_xy: np.ndarray, feature: np.ndarray, point: np.ndarray,
-    best: PoseEstimate, camera: Intrinsics, estimate_focal: bool, p: LocalizeParams,
-) -> list[tuple[np.ndarray, np.ndarray, PoseEstimate]]:  # fmt: skip
-    """The held-out folds (module docstring): (features, points, pose RANSAC fits to them)
-    of each half of the matched photo features (split at random, seeded by ``p.seed``),
-    when that pose has ``min_inliers`` and stands at ``best``'s place."""
-    matched, inverse = np.unique(feature, return_inverse=True)
-    half = (np.random.default_rng(p.seed).random(len(matched)) < 0.5)[inverse.ravel()]
-    folds = []
-    for fit in (half, ~half):
-        xy, xyz = photo_xy[feature[fit]], index.model.xyz[point[fit]]
-        pose = estimate_pose(xy, xyz, camera, estimate_focal, p)
-        if pose is None or pose.num_inliers < p.min_inliers:
-            continue
-        gap = np.linalg.norm(projection_center(pose.cam_from_world)
-                             - projection_center(best.cam_from_world))  # fmt: skip
-        if gap <= index.place_radius:
-            folds.append((feature[fit], point[fit], pose))
-    return folds
+    return u.log10_ruled_out(UNIQUE_RATE_SHARE * r.rate) > SELF_LEVEL
 
 
 def verify_place(
@@ -419,27 +348,10 @@ def verify_place(
     point: np.ndarray, best: PoseEstimate, camera: Intrinsics, estimate_focal: bool,
     p: LocalizeParams,
 ) -> Verdict:  # fmt: skip
-    """Decide between every place the photo may show (module docstring): on all the
-    matches, then, unless that reports a pose, in each held-out fold."""
+    """Decide between every place the photo may show (module docstring)."""
     if p.place_check == "off":
         first = Candidate(best, feature, point, ~index.point_repeated, verdict="reported")
         return Verdict("localized", [first])
-    verdict = _decide(index, photo_xy, desc, feature, point, best, camera, estimate_focal, p)
-    if verdict.status == "localized":
-        return verdict
-    for fold in held_out_folds(index, photo_xy, feature, point, best, camera, estimate_focal, p):
-        held_out = _decide(index, photo_xy, desc, *fold, camera, estimate_focal, p)
-        if held_out.status == "localized":
-            return held_out
-    return verdict
-
-
-def _decide(
-    index: LocIndex, photo_xy: np.ndarray, desc: np.ndarray, feature: np.ndarray,
-    point: np.ndarray, best: PoseEstimate, camera: Intrinsics, estimate_focal: bool,
-    p: LocalizeParams,
-) -> Verdict:  # fmt: skip
-    """One decision on the hypotheses of ``best`` and its matches, its tests at α / 2HF."""
     hyps = hypotheses(index, photo_xy, desc, feature, point, best, camera, estimate_focal, p)
     preds, matches = [], []
     for h in hyps:
@@ -449,24 +361,13 @@ def _decide(
         around = claim_around(anchors, photo_xy, CLAIM_CELL * p.verify_radius, CLAIM_COUNT)
         pred.claimed = np.union1d(pred.claimed, np.r_[h.feature[h.inliers], around])
         preds.append(pred)
-    level = math.log10(p.verify_alpha / (2 * len(hyps) * FOLD_TESTS))  # log10 α / 2HF
-    region = REGION_CELL * p.verify_radius
-    supported: list[int] = []  # first every match counts, then see HOLE_RADIUS
-    for _ in range(2):  # the second time, against the supported places only
-        for i, h in enumerate(hyps):
-            others = [preds[j].claimed for j in range(len(hyps)) if j != i]
-            claimed = np.unique(np.concatenate(others)) if others else np.zeros(0, np.int64)
-            at = photo_xy[np.maximum(matches[i].feature, 0)]
-            looked = np.ones(len(at), dtype=bool)
-            for j in supported:
-                if j != i:
-                    looked &= predicted_near(at, preds[j].uv, HOLE_RADIUS * p.verify_radius)
-            h.evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed,
-                                  region, looked)  # fmt: skip
-        ps = {id(h): (h.evidence.unique.log10_p_regions, h.evidence.repeated.log10_p)
-              for h in hyps}  # fmt: skip
-        supported = [j for j, h in enumerate(hyps) if min(ps[id(h)]) <= level]
-    supported = [hyps[j] for j in supported]
+    for i, h in enumerate(hyps):
+        others = [preds[j].claimed for j in range(len(hyps)) if j != i]
+        claimed = np.unique(np.concatenate(others)) if others else np.zeros(0, np.int64)
+        h.evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed)
+    level = math.log10(p.verify_alpha / (2 * len(hyps)))  # log10 α / 2H
+    ps = {id(h): (h.evidence.unique.log10_p, h.evidence.repeated.log10_p) for h in hyps}
+    supported = [h for h in hyps if min(ps[id(h)]) <= level]
     if not supported:
         ev = min(hyps, key=lambda h: min(ps[id(h)])).evidence
         for h in hyps:
