@@ -102,9 +102,10 @@ class Model:
 @pytest.fixture(scope="module", params=list(SUBSETS))
 def model(request, real_model):
     subset = SUBSETS[request.param]
-    photos = subset.photos or sorted(
-        p.name for p in (DATASETS / subset.dataset / "images").iterdir()
-    )
+    images = DATASETS / subset.dataset / "images"
+    if not images.is_dir():  # "all its photos" cannot be listed: skip, as real_model does
+        pytest.skip(f"{images} not present (set CWLOC_DATASETS to the datasets folder)")
+    photos = subset.photos or sorted(p.name for p in images.iterdir())
     return Model(subset, real_model(subset.dataset, list(photos), subset.max_image_size))
 
 
