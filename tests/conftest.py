@@ -104,7 +104,9 @@ def memo_features():
     mp.undo()
 
 
-DATASETS = Path(os.environ.get("CWLOC_DATASETS") or REPO.parent / "shared" / "datasets")
+_SHARED = [p / "shared" / "datasets" for p in REPO.parents]  # ../shared, as the benchmark
+DATASETS = Path(os.environ.get("CWLOC_DATASETS")
+                or next((d for d in _SHARED if d.is_dir()), _SHARED[0]))  # fmt: skip
 REAL_FORMAT = 1  # bump when the way real-photo models are built changes
 
 
