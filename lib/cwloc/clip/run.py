@@ -336,7 +336,7 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
     estimates: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # none: the poses as they are
     for k in idx if cp.smooth_window else []:
         r = frames[k].raw
-        if len(r.inlier_xy) and r.inlier_xyz.shape == (len(r.inlier_xy), 3):
+        if _has_inliers(r):
             est = centre_estimate(r.cam_from_world, camera or r.intrinsics, r.inlier_xy,
                                   r.inlier_xyz)  # fmt: skip
             if est is not None:
@@ -353,7 +353,7 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
         r = f.raw
         intr = camera or r.intrinsics
         f.intrinsics = intr
-        own = len(r.inlier_xy) and r.inlier_xyz.shape == (len(r.inlier_xy), 3)
+        own = _has_inliers(r)
         if own:
             f.reprojection_before = _mean_error(r.cam_from_world, intr, r)
         at, inside = r.cam_from_world, False
@@ -376,6 +376,11 @@ def _finish(frames: list[FrameResult], camera: Intrinsics | None, cp: ClipParams
             f.cam_from_world = at
         if own and f.cam_from_world is not None:
             f.reprojection_after = _mean_error(f.cam_from_world, intr, r)
+
+
+def _has_inliers(r: LocalizationResult) -> bool:
+    """Whether the frame's result carries its inliers (photo xy and model xyz, paired)."""
+    return bool(len(r.inlier_xy)) and r.inlier_xyz.shape == (len(r.inlier_xy), 3)
 
 
 def _focal_at(k: int, frames: list[FrameResult], times: np.ndarray, own: list[int]):
