@@ -5,13 +5,22 @@ from the cache the parent filled, and localizes the photos it is given; results 
 input order. A worker that dies (a crash in native code on some photo) costs only that photo:
 the pool is restarted, the photo that was running is retried alone and, if it kills its
 worker again, reported as an error.
+
+Results come back as files: ProcessPoolExecutor's parent keeps its result pipe's write end
+open, so a worker killed while sending a result larger than one atomic pipe write (PIPE_BUF,
+4 KiB on Linux) leaves the parent waiting forever for the rest of that message (reproduced on
+CPython 3.11.7 with a worker SIGKILLed mid-send). Only a file's name crosses the pipe, in one
+atomic write; a worker killed before sending it has its photo retried like any other.
 """
 
 from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
+import pickle
 import signal
+import tempfile
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -25,6 +34,7 @@ from cwloc.results import LocalizationResult
 log = logging.getLogger(__name__)
 
 _localizer = None  # the worker process's Localizer
+_outbox: Path | None = None  # the folder the worker writes its results into
 
 
 @dataclass(frozen=True)
@@ -46,21 +56,22 @@ class Source:
 
 def localize_in_processes(source: Source, tasks: list[Task], jobs: int) -> Iterator:
     """LocalizationResult of each task, in order, computed by ``jobs`` worker processes."""
-    start = 0
-    while start < len(tasks):
-        done = yield from _run_pool(source, tasks[start:], jobs)
-        start += done
-        if start < len(tasks):  # the pool broke at tasks[start]: run that one alone
-            yield from _isolate(source, tasks[start])
-            start += 1
+    with tempfile.TemporaryDirectory(prefix="cwloc-batch-") as outbox:
+        start = 0
+        while start < len(tasks):
+            done = yield from _run_pool(_pool(source, min(jobs, len(tasks) - start), outbox),
+                                        tasks[start:], jobs)  # fmt: skip
+            start += done
+            if start < len(tasks):  # the pool broke at tasks[start]: run that one alone
+                yield from _isolate(_pool(source, 1, outbox), tasks[start])
+                start += 1
 
 
-def _run_pool(source: Source, tasks: list[Task], jobs: int):
+def _run_pool(pool: ProcessPoolExecutor, tasks: list[Task], jobs: int):
     """Yield results in order until the pool breaks; return how many tasks were yielded.
 
     At most ``jobs`` photos are handed to the pool at a time: the pool would move more into
     its call queue, out of ``cancel_futures``' reach, and Ctrl-C would then wait for them."""
-    pool = _pool(source, min(jobs, len(tasks)))
     futures: dict[int, Future] = {}
     submitted = 0
     try:
@@ -73,7 +84,7 @@ def _run_pool(source: Source, tasks: list[Task], jobs: int):
                         running.append(futures[submitted])
                         submitted += 1
                     wait(running, return_when=FIRST_COMPLETED)
-                result = futures.pop(i).result()
+                result = _collect(futures.pop(i).result())
             except BrokenProcessPool:  # from result(), or from submit() once a worker died
                 log.warning("a worker process died; restarting the pool")
                 return i
@@ -83,15 +94,23 @@ def _run_pool(source: Source, tasks: list[Task], jobs: int):
         pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _isolate(source: Source, task: Task):
-    pool = _pool(source, 1)
+def _isolate(pool: ProcessPoolExecutor, task: Task):
     try:
-        result = pool.submit(_localize, task).result()
+        result = _collect(pool.submit(_localize, task).result())
     except BrokenProcessPool:
         result = crashed(task, "the worker process crashed on this photo")
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
     yield result
+
+
+def _collect(name: str) -> LocalizationResult:
+    """The result a worker wrote to ``name`` (then removed)."""
+    path = Path(name)
+    with path.open("rb") as f:
+        result = pickle.load(f)
+    path.unlink()
+    return result
 
 
 def crashed(task: Task, reason: str) -> LocalizationResult:
@@ -102,21 +121,22 @@ def crashed(task: Task, reason: str) -> LocalizationResult:
     return result
 
 
-def _pool(source: Source, jobs: int) -> ProcessPoolExecutor:
+def _pool(source: Source, jobs: int, outbox: str) -> ProcessPoolExecutor:
     return ProcessPoolExecutor(
         jobs,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_init_worker,
-        initargs=(source, logging.getLogger("cwloc").getEffectiveLevel()),
+        initargs=(source, logging.getLogger("cwloc").getEffectiveLevel(), outbox),
     )
 
 
-def _init_worker(source: Source, level: int) -> None:
+def _init_worker(source: Source, level: int, outbox: str) -> None:
     import pycolmap
 
     from cwloc.localizer import Localizer
 
-    global _localizer
+    global _localizer, _outbox
+    _outbox = Path(outbox)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     pycolmap.logging.minloglevel = 2
@@ -124,5 +144,10 @@ def _init_worker(source: Source, level: int) -> None:
                                 source.cache_dir)  # fmt: skip
 
 
-def _localize(task: Task) -> LocalizationResult:
-    return _localizer.localize(task.photo, task.params, task.intrinsics)
+def _localize(task: Task) -> str:
+    """Localize ``task`` into a file of the outbox; its name is what crosses the pipe."""
+    result = _localizer.localize(task.photo, task.params, task.intrinsics)
+    fd, name = tempfile.mkstemp(suffix=".pickle", dir=_outbox)
+    with os.fdopen(fd, "wb") as f:
+        pickle.dump(result, f, protocol=pickle.HIGHEST_PROTOCOL)
+    return name

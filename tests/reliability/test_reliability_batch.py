@@ -3,11 +3,14 @@ the results of one process, a dead worker costs nothing, and memory does not gro
 
 import json
 import os
+import pickle
+import select
 import signal
 import subprocess
 import sys
 import threading
 import time
+from concurrent.futures.process import _ResultItem
 
 import bpy
 import cv2
@@ -15,6 +18,8 @@ import pytest
 from conftest import child_pids
 from faults import bad_photos, run_cli, run_script
 
+from cwloc import batch as batch_module
+from cwloc.params import LocalizeParams
 from cwloc_addon import roots
 
 FEATURES = "2048"
@@ -156,6 +161,25 @@ def test_a_dead_worker_costs_nothing(scene, tmp_path):
     assert "worker process died" in stderr
     results = json.loads(out.read_text())["results"]
     assert [r["status"] for r in results] == ["localized"] * len(photos)
+
+
+def test_a_result_crosses_the_pipe_in_one_atomic_write(scene, localizer, tmp_path, monkeypatch):
+    """A worker's result travels as a file; only its name crosses the pool's pipe, in one
+    write of at most PIPE_BUF bytes (atomic): a worker killed in the middle of a longer
+    message would leave the parent waiting for the rest of it forever."""
+    monkeypatch.setattr(batch_module, "_localizer", localizer)
+    monkeypatch.setattr(batch_module, "_outbox", tmp_path)
+    params = LocalizeParams(max_features=int(FEATURES))
+    name = batch_module._localize(batch_module.Task(scene.queries[0], params, None))
+    message = pickle.dumps(_ResultItem(0, None, name), pickle.HIGHEST_PROTOCOL)
+    assert 4 + len(message) <= select.PIPE_BUF  # the pool's 4-byte length header included
+    result = batch_module._collect(name)
+    assert not os.listdir(tmp_path)  # read, then removed
+    assert result.status == "localized"
+    direct = localizer.localize(scene.queries[0], params)
+    assert _comparable({"results": [result.to_json()]}) == _comparable(
+        {"results": [direct.to_json()]}
+    )
 
 
 def _cmdline(pid):
