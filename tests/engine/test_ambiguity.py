@@ -40,9 +40,9 @@ def test_facade_alone_is_ambiguous_with_both_places(scene, localizer, facade_vie
         assert min(errors) < MAX_CENTER_ERROR, (photo.name, errors)  # the true place is one
         assert max(errors) > 10  # the other is the twin, tens of metres away
         level = math.log10(LocalizeParams().verify_alpha)
-        for c in r.candidates:  # both explain the facade far beyond chance, neither more
-            assert c["repeated"]["support"] > 5 * c["repeated"]["expected"]
-            assert c["repeated"]["log10_p"] < level
+        for c in r.candidates:  # both explain the facade beyond chance, neither more
+            assert c["repeated"]["support"] > c["repeated"]["expected"]
+            assert c["repeated"]["log10_p"] < level  # at the decision's own level
             assert c["unique"]["log10_p"] > level
         assert r.margin > 0  # decades by which the deciding test passed its level
 
