@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -26,6 +26,7 @@ from cwloc.progress import CancelToken, ProgressFn, check, report
 from cwloc.results import LocalizationResult, ResultStream
 from cwloc.verify.pose import estimate_pose, reprojection_errors
 
+from . import pool
 from .read import Clip, Frame
 from .smooth import angle_deg, exp_so3, smooth_path
 from .track import extrapolate, track_frame
@@ -79,6 +80,7 @@ class ClipResult:
     frames: list[FrameResult]
     intrinsics: Intrinsics | None  # the clip's one camera; None when the focal changes
     focal_source: str
+    place_decisions: list[dict] = field(default_factory=list)  # ``pool.RunDecision``s
 
     def counts(self) -> dict[str, int]:
         out = {s: sum(f.status == s for f in self.frames) for s in STATUSES}
@@ -100,6 +102,7 @@ class ClipResult:
             "intrinsics": self.intrinsics.to_dict() if self.intrinsics else None,
             "focal_source": self.focal_source,
             "counts": self.counts(),
+            "place_decisions": self.place_decisions,
             "frames": [f.to_json() for f in self.frames],
         }  # fmt: skip
 
@@ -141,10 +144,15 @@ def localize_clip(
             on_frame(i, total, frame, raw)
     report(progress, "tracking backwards", 1.0)
     _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel)
+    report(progress, "pooling the ambiguous frames' evidence", 1.0)
+    decisions = _pool_runs(loc, clip, frames, intrinsics, params, cp, stream, cancel)
+    if any(d["decided"] is not None for d in decisions):
+        _keep_place_forward(frames, cp, stream)
+        _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel)
     report(progress, "smoothing", 1.0)
     fixed, source = (intrinsics, given) if intrinsics else _clip_intrinsics(frames, params, cp)
     _finish(frames, fixed, cp, params)
-    return ClipResult(clip, frames, fixed, source)
+    return ClipResult(clip, frames, fixed, source, decisions)
 
 
 def _localize_frame(loc, photo, frame, last, camera, params, cp, cancel):
@@ -174,6 +182,21 @@ def _track(loc, photo, frame, prev, before, camera, params, cp) -> LocalizationR
     """The frame tracked from the posed frame ``prev`` (time, pose), moved on at the
     velocity from ``before`` (or None) to it; forwards or backwards in time."""
     camera, source = camera
+    feats, sift = _track_features(loc, photo, params, cp)
+    prev_t, prev_pose = prev
+    before_t, before_pose = before if before is not None else (prev_t, None)
+    dt = frame.time - prev_t
+    prior = extrapolate(prev_pose, before_pose, dt, prev_t - before_t)
+    raw = track_frame(loc.index, feats, frame.name, prior, prev_pose, max(abs(dt), 1e-6),
+                      camera, source == "estimated", params, cp)  # fmt: skip
+    raw.timings["features"] = sift
+    raw.focal_source = source
+    return raw
+
+
+def _track_features(loc, photo, params, cp):
+    """(the features of a tracked frame, the seconds their SIFT took): SIFT on the frame
+    scaled by ``track_scale`` (not below ``TRACK_MIN_SIZE``), back in the frame's pixels."""
     sift = time.perf_counter()
     device = sift_device(params.sift_device, params.max_features, cp.track_first_octave)
     gray = photo.gray
@@ -186,16 +209,7 @@ def _track(loc, photo, frame, prev, before, camera, params, cp) -> LocalizationR
                         params.max_image_size, device)  # fmt: skip
     # back to the frame's pixels (COLMAP's convention: a pixel's centre at + 0.5 scales)
     feats.xy = feats.xy * [photo.width / gray.shape[1], photo.height / gray.shape[0]]
-    sift = time.perf_counter() - sift
-    prev_t, prev_pose = prev
-    before_t, before_pose = before if before is not None else (prev_t, None)
-    dt = frame.time - prev_t
-    prior = extrapolate(prev_pose, before_pose, dt, prev_t - before_t)
-    raw = track_frame(loc.index, feats, frame.name, prior, prev_pose, max(abs(dt), 1e-6),
-                      camera, source == "estimated", params, cp)  # fmt: skip
-    raw.timings["features"] = sift
-    raw.focal_source = source
-    return raw
+    return feats, time.perf_counter() - sift
 
 
 def _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> None:
@@ -239,6 +253,87 @@ def _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> No
         f.raw = raw
         if stream is not None:
             stream.append(raw)
+
+
+def _pool_runs(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> list[dict]:
+    """The frames still ambiguous, in runs between the same places, decided by their
+    evidence pooled (``pool``): a decided run's frames localized at its place, each at its
+    hypothesis' tracked pose; the JSON of every run's decision. The images are read again."""
+    ambiguous = [k for k, f in enumerate(frames) if f.raw.status == "ambiguous"]
+    if not ambiguous:
+        return []
+    t, cpu = time.perf_counter(), time.process_time()
+    need = {frames[k].frame.index for k in ambiguous}
+    feats = {}
+    for frame, gray in clip.frames(skip=set(clip.indices) - need):
+        check(cancel)
+        if gray is not None:
+            photo = Photo(Path(frame.file or frame.name), clip.width, clip.height, gray)
+            feats[frame.index] = _track_features(loc, photo, params, cp)[0]
+    runs, i = [], 0
+    while i < len(ambiguous):
+        check(cancel)
+        j = i
+        while j + 1 < len(ambiguous) and ambiguous[j + 1] == ambiguous[j] + 1:
+            j += 1
+        ks = ambiguous[i : j + 1]
+        hyps = frames[ks[0]].raw.posed_candidates()
+        cameras = [intrinsics or h.intrinsics for h in hyps]
+        centres = [[projection_center(c.cam_from_world) for c in frames[k].raw.posed_candidates()]
+                   for k in ks]  # fmt: skip
+        tracks = pool.track_hypotheses(
+            loc.index, [feats[frames[k].frame.index] for k in ks],
+            [frames[k].frame.time for k in ks], [h.cam_from_world for h in hyps], cameras,
+            centres, params, cp,
+        )  # fmt: skip
+        n = len(tracks[0])
+        if n:
+            runs.append((ks[:n], tracks, cameras))
+        i += max(n, 1)
+    model, out, names = loc.model, [], [f.frame.name for f in frames]
+    for ks, tracks, cameras in runs:
+        d = pool.decide(tracks, loc.index, ks, len(runs), params)
+        out.append(d.to_json(names))
+        if d.decided is None:
+            continue
+        u = d.evidence[d.decided].unique
+        why = (f"ambiguous alone; the clip's place decision over {len(ks)} frames "
+               f"({frames[ks[0]].frame.name} … {frames[ks[-1]].frame.name}): unique support "
+               f"{u.support} of {u.predicted} (chance {u.expected:.1f}), log10 p "
+               f"{d.log10_p:.1f} ≤ {d.level:.1f}")  # fmt: skip
+        camera = cameras[d.decided]
+        for k, s in zip(ks, tracks[d.decided], strict=True):
+            ft = feats[frames[k].frame.index]
+            got = pool.posed(loc.index, ft, s, camera, params)
+            if got is None:
+                continue
+            cfw, feature, point = got
+            r = frames[k].raw
+            r.status, r.cam_from_world, r.intrinsics, r.reason = "localized", cfw, camera, why
+            r.num_inliers, r.margin = len(point), d.level - d.log10_p
+            r.inlier_xy, r.inlier_xyz = ft.xy[feature], model.xyz[point]
+            r.inlier_point_ids = model.point_ids[point]
+            err = reprojection_errors(cfw, camera, r.inlier_xy, r.inlier_xyz)
+            r.mean_reprojection_error = float(err.mean())
+            if stream is not None:
+                stream.append(r)
+    share = (time.perf_counter() - t) / len(ambiguous), (time.process_time() - cpu) / len(ambiguous)
+    for k in ambiguous:  # the pooling's cost, shared by the frames it was for
+        timings = frames[k].raw.timings
+        timings["pooling"] = share[0]
+        timings["total"] = timings.get("total", 0.0) + share[0]
+        timings["cpu"] = timings.get("cpu", 0.0) + share[1]
+    return out
+
+
+def _keep_place_forward(frames: list[FrameResult], cp: ClipParams, stream) -> None:
+    """Each ambiguous frame right after a localized one at the one candidate place the
+    camera can have reached from there (``_keep_place``), in order."""
+    for prev, f in zip(frames, frames[1:], strict=False):
+        if f.raw.status == "ambiguous" and prev.raw.localized:
+            _keep_place(f.raw, (prev.frame.time, prev.raw.cam_from_world), f.frame.time, cp)
+            if f.raw.localized and stream is not None:
+                stream.append(f.raw)
 
 
 def _keep_place(raw: LocalizationResult, last: tuple[float, np.ndarray], now: float,
