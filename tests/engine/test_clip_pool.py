@@ -1,0 +1,139 @@
+"""Issue 16, the clip-level place decision (``cwloc.clip.pool``) on the three-places scene's
+walk (test_clip's five frames past a facade reused at three places, one of them a facade
+alone in the model), each place's hypothesis started at the true pose moved to it
+(``twin_pose``) and tracked:
+
+- constructed frames (the first frame's sightings, each finding the repeated structure and
+  KEEP of the true place's unique points, a different few each): no frame alone decides,
+  together they decide the true place at the pooled test's own level;
+- the same frame four times is not four frames' evidence (each point is counted once);
+- frames showing the facade alone (only the features inside it kept): no place decided,
+  neither alone nor pooled."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cwloc.model.camera import parse_intrinsics_line, projection_center
+from cwloc.photo.read import Features
+
+REPO = Path(__file__).resolve().parents[2]
+FPS = 12.0
+KEEP = 3  # unique points a constructed frame finds (too few alone at the level α / H)
+
+
+@pytest.fixture(scope="module")
+def walk():
+    """(index, each frame's features, the hypotheses' start poses, the true one's index,
+    the camera, the frames' true poses, the aimed facade's corners)."""
+    from cwloc.clip.read import open_clip
+    from cwloc.clip.run import _track_features
+    from cwloc.localizer import Localizer
+    from cwloc.params import ClipParams, LocalizeParams
+    from cwloc.photo.read import Photo
+    from cwloc_scenes.clips import ClipSpec, clip_path, clip_scene
+    from cwloc_scenes.street import THREE_PLACES, build_street, three_places_scene, twin_pose
+
+    scene = three_places_scene(REPO / ".cache" / "scenes")
+    spec = ClipSpec(THREE_PLACES, "walk", frames=5, width=400, height=300, focal=350.0)
+    clip = clip_scene(spec, REPO / ".cache" / "clips")
+    loc = Localizer.open(scene.root)
+    camera = parse_intrinsics_line(clip.intrinsics_line())[1]
+    p, cp = LocalizeParams(), ClipParams(fps=FPS)
+    src = open_clip(clip.pattern, cp)
+    feats = [_track_features(loc, Photo(Path(f.name), src.width, src.height, g), p, cp)[0]
+             for f, g in src.frames()]  # fmt: skip
+    street = build_street(THREE_PLACES)
+    poses, aimed = clip_path(street, spec)
+    surfaces = street.world.surfaces
+    places = street.places[int(street.design[aimed])]
+    starts = []
+    for b in places:
+        q = poses[0] if b == aimed else twin_pose(poses[0], surfaces[aimed], surfaces[b])
+        starts.append(np.hstack([q.R, q.t[:, None]]))
+    return (loc.index, feats, starts, places.index(aimed), camera, clip.poses(),
+            surfaces[aimed].corners())  # fmt: skip
+
+
+def _track(index, feats, starts, camera):
+    from cwloc.clip import pool
+    from cwloc.params import ClipParams, LocalizeParams
+
+    times = [k / FPS for k in range(len(feats))]
+    p, cp = LocalizeParams(), ClipParams(fps=FPS)
+    cameras, candidates = [camera] * len(starts), [[] for _ in feats]
+    tracks = pool.track_hypotheses(index, feats, times, starts, cameras, candidates, p, cp)
+    assert all(len(t) == len(feats) for t in tracks), "every hypothesis tracked"
+    return tracks
+
+
+def _decide(index, tracks, frames):
+    from cwloc.clip import pool
+    from cwloc.params import LocalizeParams
+
+    return pool.decide([[t[f] for f in frames] for t in tracks], index, frames, 1,
+                       LocalizeParams())  # fmt: skip
+
+
+def _subset(feats: Features, keep: np.ndarray) -> Features:
+    return Features(feats.xy[keep], feats.descriptors[keep])
+
+
+def _spread(index, s, group: np.ndarray, g: int):
+    """Sighting ``s`` as a frame that finds only the unique points of ``group == g`` (each
+    of them nearest this frame's centre) and the repeated structure."""
+    from dataclasses import replace
+
+    unique = ~index.point_repeated[s.pred.points]
+    mine = unique & (group == g)
+    found = s.found.found & (~unique | mine)
+    matches = replace(s.found, found=found, feature=np.where(found, s.found.feature, -1))
+    return replace(s, found=matches, offset=np.where(mine, 0.0, s.offset + 1e3))
+
+
+def test_frames_ambiguous_alone_are_decided_together(walk):
+    index, feats, starts, true, camera, truth, _ = walk
+    tracks = _track(index, feats[:1], starts, camera)
+    s = tracks[true][0]
+    unique_found = np.flatnonzero(s.found.found & ~index.point_repeated[s.pred.points])
+    frames = -(-len(unique_found) // KEEP)
+    assert frames >= 3, len(unique_found)  # the construction needs a few frames' worth
+    group = np.full(len(s.pred.points), -1)
+    group[unique_found] = np.arange(len(unique_found)) % frames
+    # a clip whose frame g finds the repeated structure and KEEP unique points, its own
+    clip = [[_spread(index, s, group, g) if h == true else t[0] for g in range(frames)]
+            for h, t in enumerate(tracks)]  # fmt: skip
+    for f in range(frames):
+        alone = _decide(index, clip, [f])
+        assert alone.decided is None, (f, alone.evidence[true].unique, alone.level)
+    together = _decide(index, clip, list(range(frames)))
+    assert together.decided == true and together.log10_p <= together.level
+    assert together.evidence[true].unique.support >= KEEP * (frames - 1)
+    assert [v for h, v in enumerate(together.verdicts) if h != true] == ["ruled out"] * 2
+    assert np.linalg.norm(projection_center(s.cam_from_world) - projection_center(truth[0])) < 0.25
+
+
+def test_the_same_frame_again_is_not_more_evidence(walk):
+    index, feats, starts, true, camera, _, _ = walk
+    again = _track(index, [feats[0]] * 4, starts, camera)
+    once = _decide(index, again, [0]).evidence[true].unique
+    pooled = _decide(index, again, [0, 1, 2, 3]).evidence[true].unique
+    assert (pooled.predicted, pooled.support) == (once.predicted, once.support)
+    assert pooled.log10_p >= once.log10_p - 1e-9
+
+
+def test_a_facade_alone_is_not_decided_by_pooling(walk):
+    index, feats, starts, true, camera, truth, corners = walk
+    cam = camera.to_pycolmap()
+    facade = []
+    for ft, gt in zip(feats, truth, strict=True):
+        quad = np.asarray(cam.img_from_cam(corners @ gt[:, :3].T + gt[:, 3]), np.float64)
+        lo, hi = quad.min(0), quad.max(0)  # the facade's bounding box in the frame
+        inside = np.flatnonzero(((ft.xy >= lo) & (ft.xy <= hi)).all(1))
+        facade.append(_subset(ft, inside))
+    tracks = _track(index, facade, starts, camera)
+    for f in range(len(facade)):
+        assert _decide(index, tracks, [f]).decided is None
+    pooled = _decide(index, tracks, list(range(len(facade))))
+    assert pooled.decided is None, (pooled.log10_p, pooled.level, pooled.verdicts)
