@@ -10,6 +10,7 @@ alone in the model), each place's hypothesis started at the true pose moved to i
 - frames showing the facade alone (only the features inside it kept): no place decided,
   neither alone nor pooled."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -109,6 +110,8 @@ def test_frames_ambiguous_alone_are_decided_together(walk):
         assert alone.decided is None, (f, alone.evidence[true].unique, alone.level)
     together = _decide(index, clip, list(range(frames)))
     assert together.decided == true and together.log10_p <= together.level
+    doc = json.loads(json.dumps(together.to_json([f"frame_{k:06d}" for k in range(frames)])))
+    assert doc["decided"] == true and doc["p_value"] <= 10 ** doc["log10_level"]
     assert together.evidence[true].unique.support >= KEEP * (frames - 1)
     assert [v for h, v in enumerate(together.verdicts) if h != true] == ["ruled out"] * 2
     assert np.linalg.norm(projection_center(s.cam_from_world) - projection_center(truth[0])) < 0.25

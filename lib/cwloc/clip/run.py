@@ -4,8 +4,10 @@ cold (the method with its place check), the others tracked from the previous pos
 set of intrinsics for the clip (given, a movie's metadata, EXIF of a sequence's frames, or
 the median of the per-frame P4Pf focals with every frame re-solved at it), or each frame's
 own focal when it changes (EXIF focals that differ, or ``ClipParams.zoom``); then the
-robust smoother (``smooth``). Each frame's raw result is appended to a results stream as it
-is done, so an interrupted clip resumes where it stopped."""
+robust smoother (``smooth``). Frames still ambiguous, in runs between the same places, are
+decided by their evidence pooled over the run (``pool``), then their neighbours by the
+clip's continuity. Each frame's raw result is appended to a results stream as it is done,
+so an interrupted clip resumes where it stopped."""
 
 from __future__ import annotations
 
@@ -279,6 +281,9 @@ def _pool_runs(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> lis
         ks = ambiguous[i : j + 1]
         hyps = frames[ks[0]].raw.posed_candidates()
         cameras = [intrinsics or h.intrinsics for h in hyps]
+        if any(c is None for c in cameras):
+            i = j + 1
+            continue
         centres = [[projection_center(c.cam_from_world) for c in frames[k].raw.posed_candidates()]
                    for k in ks]  # fmt: skip
         tracks = pool.track_hypotheses(
