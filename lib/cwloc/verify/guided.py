@@ -37,7 +37,7 @@ import numpy as np
 
 from cwloc.cw.index import LocIndex, csr
 from cwloc.model.camera import Intrinsics, projection_center
-from cwloc.nn import best_per, gather
+from cwloc.nn import best_per, gather, row_norms
 from cwloc.params import LocalizeParams
 
 CHANCE_DRAWS = 4000  # (predicted view, photo feature) pairs drawn at random to measure q
@@ -131,7 +131,7 @@ def predict(
     center, axis = projection_center(cam_from_world), cam_from_world[2, :3]
     cos_max = math.cos(math.radians(p.verify_angle))
     near = np.flatnonzero(axes @ axis >= cos_max)
-    near = near[np.argsort(np.linalg.norm(centers[near] - center, axis=1))[: p.verify_images]]
+    near = near[np.argsort(row_norms(centers[near] - center))[: p.verify_images]]
     values, starts = index.image_views  # the nearest camera's views first
     lo, hi = starts[near], starts[near + 1]
     views = np.concatenate([values[:0]] + [values[a:b] for a, b in zip(lo, hi, strict=True)])
@@ -140,7 +140,7 @@ def predict(
     to_pose = center - xyz
     to_model = np.repeat(centers[near], hi - lo, axis=0) - xyz  # each view's camera
     cos = np.einsum("ij,ij->i", to_pose, to_model) / np.maximum(
-        np.linalg.norm(to_pose, axis=1) * np.linalg.norm(to_model, axis=1), 1e-12
+        row_norms(to_pose) * row_norms(to_model), 1e-12
     )
     seen = np.flatnonzero(cos >= cos_max)
     # each point once, with its first view: sorted (point, position) keys, a plain sort of
@@ -181,7 +181,7 @@ def _pairs(uv: np.ndarray, xy: np.ndarray, radius: float) -> tuple[np.ndarray, n
                            for dy in (-1, 0, 1) for dx in (-1, 0, 1)])  # fmt: skip
     feat, owner = gather(features, starts, keys)
     proj = np.tile(np.arange(len(uv)), 9)[owner]
-    close = np.linalg.norm(xy[feat] - uv[proj], axis=1) < radius
+    close = row_norms(xy[feat] - uv[proj]) < radius
     return proj[close], feat[close]
 
 
