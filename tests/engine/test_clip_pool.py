@@ -8,7 +8,7 @@ alone in the model), each place's hypothesis started at the true pose moved to i
   together they decide the true place at the pooled test's own level;
 - the same frame four times is not four frames' evidence (each point is counted once);
 - frames showing the facade alone (only the features inside it kept): no place decided,
-  neither alone nor pooled."""
+  neither by one frame nor pooled, nor with one place as the run's only hypothesis."""
 
 import json
 from pathlib import Path
@@ -140,3 +140,8 @@ def test_a_facade_alone_is_not_decided_by_pooling(walk):
         assert _decide(index, tracks, [f]).decided is None
     pooled = _decide(index, tracks, list(range(len(facade))))
     assert pooled.decided is None, (pooled.log10_p, pooled.level, pooled.verdicts)
+    # nor any one place as the run's only hypothesis (its other places ruled out by the
+    # frames' own checks): no twin's claims then, only its own repeated structure's region
+    for t in tracks:
+        alone = _decide(index, [t], list(range(len(facade))))
+        assert alone.decided is None, (alone.evidence[0].unique, alone.level)

@@ -16,7 +16,10 @@ found point is found again in most frames of its run), and neither is a chance m
 same unrelated feature. Each point is judged in one frame, chosen before its matches are
 looked at: the one where its projection is nearest the image centre; found or not there,
 and by chance with that frame's p_i = 1 − (1 − q)^m (``guided``). Unique support counts the
-found points whose feature no other hypothesis claims in that frame (``evidence``).
+found points whose feature no other hypothesis claims in that frame (``evidence``), nor the
+hypothesis' own repeated structure (``claim_around`` its fitted and repeated matches): what
+a twin posed on the same facade would claim, whether or not the run has that twin among
+its hypotheses (a run of one place has no other to claim it).
 
 *Decision*, at the clip's false-alarm rate α (``verify_alpha``): with H hypotheses and R
 runs in the clip, each run's H unique-support tests are made at α / HR (Bonferroni). A
@@ -25,8 +28,8 @@ other hypothesis is ruled out as the place check rules one out: by the decided p
 positive evidence (its p-value ≤ the level × the other's own), or by negative evidence (the
 unique points the other predicts are found improbably less often than at the decided
 place's rate, ``Support.log10_ruled_out``). Otherwise the run stays ambiguous. A reused
-facade's points that the model holds at one place only (unflagged) are found at that place
-but claimed by its twin, whose pose fits the same facade: they never decide a run."""
+facade's points that the model holds at one place only (their flag says unique) stand in
+the region the facade's repeated matches explain: they do not count."""
 
 from __future__ import annotations
 
@@ -67,6 +70,7 @@ class Sighting:
     pred: Prediction
     found: GuidedMatches
     claimed: np.ndarray
+    region: np.ndarray  # the features its repeated structure explains (``claim_around``)
     offset: np.ndarray  # per predicted point: pixels from the image centre to its projection
 
 
@@ -130,9 +134,10 @@ def sight(
     near = guided_matches(index, check, feats.xy, desc, usable, p)
     anchors = np.r_[fit_feature, near.repeated_features]
     around = claim_around(anchors, feats.xy, CLAIM_CELL * p.verify_radius, CLAIM_COUNT)
-    claimed = np.union1d(check.claimed, np.r_[fit_feature, around])
+    region = np.union1d(fit_feature, around)
+    claimed = np.union1d(check.claimed, region)
     offset = np.linalg.norm(check.uv - [camera.width / 2, camera.height / 2], axis=1)
-    return Sighting(cfw, fit_feature, fit_point, check, near, claimed, offset)
+    return Sighting(cfw, fit_feature, fit_point, check, near, claimed, region, offset)
 
 
 def track_hypotheses(
@@ -188,13 +193,14 @@ def posed(index: LocIndex, feats: Features, s: Sighting, camera: Intrinsics,
 def pooled_evidence(index: LocIndex, track: list[Sighting], others: list[list[Sighting]]):
     """One hypothesis' evidence over its sightings (module docstring): each point once, as
     the frame where its projection is nearest the image centre sees it, the features the
-    other hypotheses claim in that frame not counted for it. ``evidence`` takes one chance
+    other hypotheses claim in that frame, and those its own repeated structure explains,
+    not counted for it. ``evidence`` takes one chance
     q per prediction: each point's m is restated at the run's largest q so that
     1 − (1 − q)^m is its own frame's p_i."""
     stride = 1 + max([int(s.found.feature.max(initial=-1)) for s in track]
                      + [int(s.claimed.max(initial=-1)) for t in others for s in t])  # fmt: skip
-    claimed = np.concatenate([s.claimed + f * stride for t in others
-                              for f, s in enumerate(t)] or [np.zeros(0, np.int64)])  # fmt: skip
+    claimed = np.concatenate([s.claimed + f * stride for t in others for f, s in enumerate(t)]
+                             + [s.region + f * stride for f, s in enumerate(track)])  # fmt: skip
     points = np.concatenate([s.pred.points for s in track])
     found = np.concatenate([s.found.found for s in track])
     feature = np.concatenate(
