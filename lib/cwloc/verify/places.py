@@ -153,12 +153,17 @@ def find_rival(
     """The best pose on the matches ``best`` leaves out, if it stands at another place
     (camera centres farther apart than the index's place radius). A rival needs
     ``p.min_inliers`` of them: RANSAC stops when a pose of that inlier ratio would have been
-    found at its confidence (when there is no rival, it ran to its 10,000-trial cap)."""
+    found at its confidence (when there is no rival, it ran to its 10,000-trial cap). The
+    photo has one focal length: with it estimated, the rival is posed by P3P at the best
+    pose's (P4Pf's 4-point samples ran to the cap on 18-89 left-out matches of the 1M-view
+    scene) and keeps ``focal_estimated``, so a kept rival's focal is refined on its guided
+    matches (:func:`refine_on_guided`)."""
     keep = ~best.inlier_mask
     if keep.sum() < p.min_inliers:
         return None
     ratio = max(MIN_INLIER_RATIO, p.min_inliers / keep.sum())
-    pose = estimate_pose(xy[keep], xyz[keep], camera, estimate_focal, p, ratio)
+    focal_from = best.intrinsics if estimate_focal else camera
+    pose = estimate_pose(xy[keep], xyz[keep], focal_from, False, p, ratio)
     if pose is None or pose.num_inliers < p.min_inliers:
         return None
     gap = np.linalg.norm(projection_center(pose.cam_from_world)
@@ -167,7 +172,7 @@ def find_rival(
         return None
     mask = np.zeros(len(xy), dtype=bool)
     mask[np.flatnonzero(keep)[pose.inlier_mask]] = True
-    return PoseEstimate(pose.cam_from_world, pose.intrinsics, mask, pose.focal_estimated)
+    return PoseEstimate(pose.cam_from_world, pose.intrinsics, mask, estimate_focal)
 
 
 def look_alike_pairs(
