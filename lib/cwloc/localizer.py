@@ -32,11 +32,16 @@ from cwloc.verify.pose import (
     estimate_pose,
     reprojection_errors,
 )
-from cwloc.verify.sanity import implausible_pose
+from cwloc.verify.sanity import distinct_inliers, implausible_pose
 
 log = logging.getLogger(__name__)
 
 TOP = 5  # clusters / images listed in a result
+# Distinct inliers a pose of fewer than ``min_inliers`` needs to be a hypothesis of the place
+# check (``_not_a_hypothesis``): the largest minimal sample of the pose solvers (the DLT's 6
+# points; P3P and P4Pf need 3 and 4), so that the pose is more than the sample it was solved
+# from.
+WEAK_MIN_DISTINCT = 6
 
 
 class Hooks:
@@ -244,9 +249,9 @@ class Localizer:
         result.timings["ransac"] = time.perf_counter() - t
         result.counts["ransac_inliers"] = 0 if pose is None else pose.num_inliers
         report(progress, "place check", 0.9)
-        if pose is None or pose.num_inliers < params.min_inliers:
-            found = 0 if pose is None else pose.num_inliers
-            result.reason = f"{found} inliers of {len(xy)} matches (need {params.min_inliers})"
+        problem = _not_a_hypothesis(pose, matches.point, xy, params)
+        if problem:
+            result.reason = problem
             return
         t, cpu = time.perf_counter(), time.process_time()
         verdict = verify_place(self.index, feats.xy, desc, matches.feature, matches.point, pose,
@@ -258,6 +263,8 @@ class Localizer:
         result.margin = verdict.margin
         if verdict.status == "not_localized":
             result.reason = verdict.reason
+            if pose.num_inliers < params.min_inliers:
+                result.reason = f"a weak pose ({pose.num_inliers} inliers): {verdict.reason}"
             return
         best = verdict.candidates[0]
         pose, inl = best.pose, best.inliers
@@ -277,6 +284,25 @@ class Localizer:
         result.inlier_point_ids = self.model.point_ids[points[inl]]
         err = reprojection_errors(pose.cam_from_world, pose.intrinsics, xy[inl], xyz[inl])
         result.mean_reprojection_error = float(err.mean())
+
+
+def _not_a_hypothesis(
+    pose: PoseEstimate | None, points: np.ndarray, xy: np.ndarray, params: LocalizeParams
+) -> str | None:
+    """Why the RANSAC pose goes to no place check; None when it does. With the place check
+    on, a *weak* pose (fewer than ``min_inliers`` inliers, ``WEAK_MIN_DISTINCT`` distinct)
+    is a hypothesis like any other: guided matching at it finds the structure it predicts
+    (a reused facade whose matches the ratio test lost to their look-alikes), the check's
+    binomial test decides, and a pose is reported only re-solved on those matches with
+    ``min_inliers`` distinct inliers (``sanity.py``)."""
+    found = 0 if pose is None else pose.num_inliers
+    if pose is not None and found >= params.min_inliers:
+        return None
+    if pose is not None and params.place_check == "on":
+        inl = pose.inlier_mask
+        if distinct_inliers(points[inl], xy[inl]) >= WEAK_MIN_DISTINCT:
+            return None
+    return f"{found} inliers of {len(xy)} matches (need {params.min_inliers})"
 
 
 def _choose_intrinsics(

@@ -1,6 +1,7 @@
 """Verification by guided matching (``verify/guided.py``, ``verify/places.py``): the binomial
-bound, a weak pose at a place the photo does not show refused, a weak true pose kept, the
-three-places case, and the evidence in the CLI's JSON."""
+bound, a weak pose at a place the photo does not show refused, a weak true pose kept, a weak
+RANSAC pose (fewer than min_inliers) checked as a hypothesis, the three-places case, and the
+evidence in the CLI's JSON."""
 
 import json
 import math
@@ -10,13 +11,15 @@ import sys
 import numpy as np
 import pytest
 
+from cwloc.localizer import WEAK_MIN_DISTINCT
+from cwloc.matches import Matches
 from cwloc.methods import METHODS
 from cwloc.model.camera import pose_errors, projection_center
 from cwloc.params import LocalizeParams
 from cwloc.photo.read import extract_gray, read_photo
 from cwloc.verify.guided import log10_binom_cdf, log10_binom_sf, predict
 from cwloc.verify.places import verify_place
-from cwloc.verify.pose import estimate_pose
+from cwloc.verify.pose import estimate_pose, reprojection_errors
 
 WEAK = 14  # inliers of the weak poses (vfgf wrote a wrong pose with 14 on a real castle photo)
 
@@ -83,6 +86,78 @@ def test_weak_true_pose_is_kept(scene, localizer, photo):
     # ratio of 5 × the chance count, asserted here before, is no such test: a fresh build of
     # this street gave 536 against 111.3, 4.8 ×, at log10 p −245 against a level of −4.6)
     assert ev.log10_p <= verdict.level and verdict.margin > 0
+
+
+FEW = 8  # RANSAC inliers of a weak pose: fewer than min_inliers (12), 6 distinct at least
+
+
+def _cw_keeping(monkeypatch, choose):
+    """cw whose matches are cut down by ``choose(matches, photo_xy)``: a method that lost
+    most of a photo's matches (as the ratio test loses a reused facade's to their
+    look-alikes), RANSAC then finding a weak pose."""
+    cw = METHODS["cw"]
+
+    def cut(index, desc, p, query=None):
+        m = cw(index, desc, p, query)
+        feature, point = choose(m, query.xy)
+        return Matches(feature, point, m.counts, m.timings, m.cluster_votes)
+
+    monkeypatch.setitem(METHODS, "cw", cut)
+
+
+def test_weak_ransac_pose_at_the_true_place_becomes_a_checked_hypothesis(
+    scene, localizer, intrinsics, monkeypatch
+):
+    """RANSAC finds FEW inliers (the true pose's matches cut to FEW, the rest far off it):
+    the pose goes to the place check, whose guided matching finds what it predicts beyond
+    chance, and the pose reported is re-solved on those matches (min_inliers at least)."""
+    q = scene.queries[1]
+    truth = scene.gt_pose(q.name)
+    camera = intrinsics[q.name]
+
+    def choose(m, xy):
+        err = reprojection_errors(truth, camera, xy[m.feature], localizer.model.xyz[m.point])
+        agree = np.flatnonzero(err < 2.0)
+        keep = np.r_[agree[np.linspace(0, len(agree) - 1, FEW).astype(int)],
+                     np.flatnonzero(err > 50.0)]  # fmt: skip
+        return m.feature[keep], m.point[keep]
+
+    _cw_keeping(monkeypatch, choose)
+    p = LocalizeParams()
+    r = localizer.localize(q, p, camera)
+    assert WEAK_MIN_DISTINCT <= r.counts["ransac_inliers"] < p.min_inliers  # a weak pose
+    assert r.status == "localized", r.reason
+    assert r.num_inliers >= p.min_inliers  # re-solved on the guided matches
+    assert pose_errors(r.cam_from_world, truth)[0] < 0.5
+    assert r.margin > 0  # its support passed the decision's level α / 2H
+    off = localizer.localize(q, LocalizeParams(place_check="off"), camera)
+    assert off.status == "not_localized"  # without the check, a weak pose is no pose
+
+
+def test_weak_ransac_pose_on_a_negative_photo_is_not_localized(
+    scene, localizer, intrinsics, monkeypatch
+):
+    """A photo of another street, its matches plus FEW that agree with a pose of this model
+    (its features nearest the projections of points a query's true pose sees): RANSAC finds
+    that weak pose, and the place check refuses it, its support not beyond chance."""
+    q = scene.queries[0]
+    truth, camera = scene.gt_pose(q.name), intrinsics[q.name]
+    pred = predict(localizer.index, truth, camera, LocalizeParams())
+
+    def choose(m, xy):
+        gap = np.linalg.norm(xy[None] - pred.uv[:, None], axis=2)
+        nearest, dist = gap.argmin(1), gap.min(1)
+        close = np.flatnonzero(dist < 2.0)
+        pick = close[np.linspace(0, len(close) - 1, FEW).astype(int)]
+        return np.r_[m.feature, nearest[pick]], np.r_[m.point, pred.points[pick]]
+
+    _cw_keeping(monkeypatch, choose)
+    p = LocalizeParams()
+    for negative in scene.negatives:
+        r = localizer.localize(negative, p, camera)
+        assert WEAK_MIN_DISTINCT <= r.counts["ransac_inliers"] < p.min_inliers  # a weak pose
+        assert r.status == "not_localized", (negative.name, r.status, r.num_inliers)
+        assert "weak pose" in r.reason and "not beyond chance" in r.reason, r.reason
 
 
 def test_place_check_off_reports_the_best_pose(localizer, photo):
