@@ -92,9 +92,9 @@ FEW = 8  # RANSAC inliers of a weak pose: fewer than min_inliers (12), 6 distinc
 
 
 def _cw_keeping(monkeypatch, choose):
-    """cw whose matches are cut down by ``choose(matches, photo_xy)``: a method that lost
-    most of a photo's matches (as the ratio test loses a reused facade's to their
-    look-alikes), RANSAC then finding a weak pose."""
+    """cw whose matches are replaced by ``choose(matches, photo_xy)``'s (features, points):
+    a method that lost most of a photo's matches (as the ratio test loses a reused facade's
+    to their look-alikes), RANSAC then finding a weak pose."""
     cw = METHODS["cw"]
 
     def cut(index, desc, p, query=None):
@@ -105,10 +105,17 @@ def _cw_keeping(monkeypatch, choose):
     monkeypatch.setitem(METHODS, "cw", cut)
 
 
+def _spread(features: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """FEW positions into ``features``, at distinct pixels, evenly over their order."""
+    pixel = np.round(xy[features]).astype(np.int64)
+    distinct = np.sort(np.unique(pixel, axis=0, return_index=True)[1])
+    return distinct[np.linspace(0, len(distinct) - 1, FEW).astype(int)]
+
+
 def test_weak_ransac_pose_at_the_true_place_becomes_a_checked_hypothesis(
     scene, localizer, intrinsics, monkeypatch
 ):
-    """RANSAC finds FEW inliers (the true pose's matches cut to FEW, the rest far off it):
+    """RANSAC finds FEW inliers (the matches that agree with the true pose cut to FEW):
     the pose goes to the place check, whose guided matching finds what it predicts beyond
     chance, and the pose reported is re-solved on those matches (min_inliers at least)."""
     q = scene.queries[1]
@@ -118,9 +125,8 @@ def test_weak_ransac_pose_at_the_true_place_becomes_a_checked_hypothesis(
     def choose(m, xy):
         err = reprojection_errors(truth, camera, xy[m.feature], localizer.model.xyz[m.point])
         agree = np.flatnonzero(err < 2.0)
-        keep = np.r_[agree[np.linspace(0, len(agree) - 1, FEW).astype(int)],
-                     np.flatnonzero(err > 50.0)]  # fmt: skip
-        return m.feature[keep], m.point[keep]
+        pick = agree[_spread(m.feature[agree], xy)]
+        return m.feature[pick], m.point[pick]
 
     _cw_keeping(monkeypatch, choose)
     p = LocalizeParams()
@@ -137,19 +143,18 @@ def test_weak_ransac_pose_at_the_true_place_becomes_a_checked_hypothesis(
 def test_weak_ransac_pose_on_a_negative_photo_is_not_localized(
     scene, localizer, intrinsics, monkeypatch
 ):
-    """A photo of another street, its matches plus FEW that agree with a pose of this model
-    (its features nearest the projections of points a query's true pose sees): RANSAC finds
-    that weak pose, and the place check refuses it, its support not beyond chance."""
+    """A photo of another street, FEW of its features matched to the points a query's true
+    pose projects nearest them: RANSAC finds that weak pose, and the place check refuses
+    it, its support not beyond chance."""
     q = scene.queries[0]
     truth, camera = scene.gt_pose(q.name), intrinsics[q.name]
     pred = predict(localizer.index, truth, camera, LocalizeParams())
 
     def choose(m, xy):
         gap = np.linalg.norm(xy[None] - pred.uv[:, None], axis=2)
-        nearest, dist = gap.argmin(1), gap.min(1)
-        close = np.flatnonzero(dist < 2.0)
-        pick = close[np.linspace(0, len(close) - 1, FEW).astype(int)]
-        return np.r_[m.feature, nearest[pick]], np.r_[m.point, pred.points[pick]]
+        nearest, close = gap.argmin(1), np.flatnonzero(gap.min(1) < 2.0)
+        pick = close[_spread(nearest[close], xy)]
+        return nearest[pick], pred.points[pick]
 
     _cw_keeping(monkeypatch, choose)
     p = LocalizeParams()
