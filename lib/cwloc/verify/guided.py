@@ -5,8 +5,9 @@ beyond the n·p matches chance would give.
 *Predicted visible*: the points that the ``verify_images`` model cameras nearest the pose,
 looking within ``verify_angle`` of its direction, saw from within ``verify_angle`` of its
 ray, that project in front of the camera and inside the photo. The points the pose was
-fitted to (its RANSAC inliers) and their photo features are left out: they agree with the
-pose by construction and are no evidence for it.
+fitted to and their photo features are left out: they agree with the pose by construction
+and are no evidence for it (``places.held_out``: the place check refits a pose on its
+inliers on repeated structure, so that its inliers on unique structure are tested).
 
 *Guided matching*: each such point's views are compared with the photo's features within
 ``verify_radius`` pixels of its projection; it is *found* when the nearest descriptor is
