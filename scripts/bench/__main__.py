@@ -1105,7 +1105,8 @@ def main(argv: list[str] | None = None) -> int:
     report.write()
     if args.update_readme and args.only:
         command += " --only " + " ".join(args.only) + " --update-readme"
-        update_subsections(REPO / "README.md", out, args.only, command)
+        # the run's own tables (a section's keys are not its --only name: peer -> colmap_peer)
+        update_subsections(REPO / "README.md", out, [k for k, _, _ in report.sections], command)
     elif args.update_readme:
         update_readme(REPO / "README.md", out, command)
     print(
