@@ -37,9 +37,7 @@ chance that a pose whose support chance explains passes any of them is at most Î
   make plausible (``explains_its_unique``): a twin across the street posed on the photo's
   reused facade finds most of that facade's points but only its chance share of the unique
   surroundings it predicts, and a few unflagged points of the facade can still carry its
-  unique-support p-value past the level. And only when it explains the view as a whole: its
-  predicted points are found at ``VIEW_RATE`` or a rate not improbably below it (a pose
-  fitted to a look-alike patch of another street finds the patch, chance elsewhere).
+  unique-support p-value past the level.
 - No unique support anywhere: ``ambiguous``, the candidates every place whose repeated
   structure is found beyond chance and not ruled out (its unique points at
   ``UNIQUE_RATE_SHARE`` Ã— the rate the best place's repeated points are found: the share
@@ -72,7 +70,6 @@ from cwloc.verify.guided import (
     claim_around,
     evidence,
     guided_matches,
-    log10_binom_cdf,
     measure_chance,
     predict,
 )
@@ -105,16 +102,6 @@ TRANSFER_TRIALS = 200  # RANSAC samples of the rigid map
 # A true place failing this test is left a candidate (ambiguous), never reported wrongly.
 UNIQUE_RATE_SHARE = 0.25
 SELF_LEVEL = -3.0
-# A deciding place explains the view: its predicted points (unique and repeated) are found
-# at a rate not improbably below VIEW_RATE (log10 P > SELF_LEVEL). A pose fitted to a
-# look-alike patch of another street (a negative) finds that patch and chance elsewhere.
-# Measured with the held-out unique inliers (:func:`held_out`) by replaying the place check
-# on the captured inputs of BENCH_STREET seeds 0-5, 4 methods: the 305 true places that
-# decided on seeds 0-4 found 13.4 % or more of their predicted points (median about 40 %);
-# the 3 negatives localized on seed 5 (global n000, p2f n000, n002: the defect this rule
-# was found for, on a check seed) found 2.9-3.7 %. 0.1 lies between; it changes no result
-# on seeds 0-4.
-VIEW_RATE = 0.1
 
 
 @dataclass(eq=False)
@@ -412,12 +399,8 @@ def refine_on_guided(
 
 def explains_its_unique(h: Candidate) -> bool:
     """Whether the place finds its unique points at a rate its repeated points make
-    plausible, and its predicted points as a whole at ``VIEW_RATE`` (module docstring; the
-    constants above)."""
+    plausible (module docstring; the constants above)."""
     u, r = h.evidence.unique, h.evidence.repeated
-    n = u.predicted + r.predicted
-    if n and log10_binom_cdf(u.found + r.found, n, VIEW_RATE) <= SELF_LEVEL:
-        return False
     if not u.predicted or not r.predicted:
         return True
     return u.log10_ruled_out(UNIQUE_RATE_SHARE * r.rate) > SELF_LEVEL
