@@ -17,7 +17,7 @@ same unrelated feature. Each point is judged in one frame, chosen before its mat
 looked at: the one where its projection is nearest the image centre; found or not there,
 and by chance with that frame's p_i = 1 − (1 − q)^m (``guided``). Unique support counts the
 found points whose feature no other hypothesis claims in that frame (``evidence``), nor the
-hypothesis' own repeated structure (``claim_around`` its fitted and repeated matches): what
+hypothesis' own repeated structure (``places.repeated_region``): what
 a twin posed on the same facade would claim, whether or not the run has that twin among
 its hypotheses (a run of one place has no other to claim it).
 
@@ -46,13 +46,12 @@ from cwloc.verify.guided import (
     Evidence,
     GuidedMatches,
     Prediction,
-    claim_around,
     evidence,
     guided_matches,
     measure_chance,
     predict,
 )
-from cwloc.verify.places import CLAIM_CELL, CLAIM_COUNT
+from cwloc.verify.places import repeated_region
 from cwloc.verify.pose import PoseEstimate, estimate_pose, refine_pose, reprojection_errors
 from cwloc.verify.sanity import implausible_pose
 
@@ -70,7 +69,7 @@ class Sighting:
     pred: Prediction
     found: GuidedMatches
     claimed: np.ndarray
-    region: np.ndarray  # the features its repeated structure explains (``claim_around``)
+    region: np.ndarray  # the features its repeated structure explains (``repeated_region``)
     offset: np.ndarray  # per predicted point: pixels from the image centre to its projection
 
 
@@ -132,9 +131,7 @@ def sight(
     usable = np.setdiff1d(everything, fit_feature)
     measure_chance(index, check, desc, usable, p)
     near = guided_matches(index, check, feats.xy, desc, usable, p)
-    anchors = np.r_[fit_feature, near.repeated_features]
-    around = claim_around(anchors, feats.xy, CLAIM_CELL * p.verify_radius, CLAIM_COUNT)
-    region = np.union1d(fit_feature, around)
+    region = repeated_region(fit_feature, near, feats.xy, p)
     claimed = np.union1d(check.claimed, region)
     offset = np.linalg.norm(check.uv - [camera.width / 2, camera.height / 2], axis=1)
     return Sighting(cfw, fit_feature, fit_point, check, near, claimed, region, offset)

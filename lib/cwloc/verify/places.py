@@ -397,6 +397,18 @@ def refine_on_guided(
         h.pose, h.feature, h.point = pose, feature, point
 
 
+def repeated_region(
+    fitted: np.ndarray, found: GuidedMatches, photo_xy: np.ndarray, p: LocalizeParams
+) -> np.ndarray:  # fmt: skip
+    """The features a place's repeated structure explains: those its pose was ``fitted``
+    to, and those :func:`guided.claim_around` gives around them and its guided matches on
+    repeated structure (``CLAIM_COUNT`` of them in cells of ``CLAIM_CELL`` ×
+    ``verify_radius``). Used by the place check and by the clip's pooled decision."""
+    anchors = np.r_[fitted, found.repeated_features]
+    around = claim_around(anchors, photo_xy, CLAIM_CELL * p.verify_radius, CLAIM_COUNT)
+    return np.union1d(fitted, around)
+
+
 def explains_its_unique(h: Candidate) -> bool:
     """Whether the place finds its unique points at a rate its repeated points make
     plausible (module docstring; the constants above)."""
@@ -420,9 +432,8 @@ def verify_place(
     for h in hyps:
         pred, found = guide(index, h, photo_xy, desc, p)
         matches.append(found)
-        anchors = np.r_[h.feature[h.inliers], found.repeated_features]
-        around = claim_around(anchors, photo_xy, CLAIM_CELL * p.verify_radius, CLAIM_COUNT)
-        pred.claimed = np.union1d(pred.claimed, np.r_[h.feature[h.inliers], around])
+        region = repeated_region(h.feature[h.inliers], found, photo_xy, p)
+        pred.claimed = np.union1d(pred.claimed, region)
         preds.append(pred)
     for i, h in enumerate(hyps):
         others = [preds[j].claimed for j in range(len(hyps)) if j != i]
