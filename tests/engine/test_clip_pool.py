@@ -6,7 +6,7 @@ alone in the model), each place's hypothesis started at the true pose moved to i
 - constructed frames (the first frame's sightings, each finding the repeated structure and
   KEEP of the true place's unique points, a different few each): no frame alone decides,
   together they decide the true place at the pooled test's own level;
-- the same frame four times is not four frames' evidence (each point is counted once);
+- the same sighting four times is not four frames' evidence (each point is counted once);
 - frames showing the facade alone (only the features inside it kept): no place decided,
   neither by one frame nor pooled, nor with one place as the run's only hypothesis."""
 
@@ -118,12 +118,16 @@ def test_frames_ambiguous_alone_are_decided_together(walk):
 
 
 def test_the_same_frame_again_is_not_more_evidence(walk):
+    """The same sighting four times (not the frame tracked four times: frame k's tracking
+    starts from frame k − 1's fitted pose, so its sighting is a slightly different one)."""
     index, feats, starts, true, camera, _, _ = walk
-    again = _track(index, [feats[0]] * 4, starts, camera)
-    once = _decide(index, again, [0]).evidence[true].unique
+    tracks = _track(index, feats[:1], starts, camera)
+    again = [t * 4 for t in tracks]
+    once = _decide(index, tracks, [0]).evidence[true].unique
     pooled = _decide(index, again, [0, 1, 2, 3]).evidence[true].unique
+    assert once.support > 0  # the true place finds unique points: there is evidence to repeat
     assert (pooled.predicted, pooled.support) == (once.predicted, once.support)
-    assert pooled.log10_p >= once.log10_p - 1e-9
+    assert pooled.log10_p == pytest.approx(once.log10_p)
 
 
 def test_a_facade_alone_is_not_decided_by_pooling(walk):
