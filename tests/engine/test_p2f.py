@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cwloc.cw.index import csr
-from cwloc.localizer import Localizer
+from cwloc.localizer import WEAK_MIN_DISTINCT, Localizer
 from cwloc.methods import METHODS
 from cwloc.model.camera import pose_errors
 from cwloc.p2f.kcover import KIND, greedy_kcover, image_coverage
@@ -361,13 +361,15 @@ def test_variants_reject_negatives(scene, localizer, method):
 
 
 def test_combined_falls_back_to_f2p_when_the_p2f_pose_fails(scene, localizer, intrinsics):
-    q = scene.queries[0]
-    few = LocalizeParams(method="p2f", p2f_matches=6, rival_clusters=0)
+    """p2f stopped at fewer matches than a weak pose's distinct inliers (6 would become a
+    place-checked hypothesis on a build where all 6 are right): no p2f pose on any build."""
+    q, n = scene.queries[0], WEAK_MIN_DISTINCT - 1
+    few = LocalizeParams(method="p2f", p2f_matches=n, rival_clusters=0)
     p2f_only = localizer.localize(q, few, intrinsics[q.name])
     assert p2f_only.status == "not_localized"
-    params = LocalizeParams(method="combined", p2f_matches=6, rival_clusters=0)
+    params = LocalizeParams(method="combined", p2f_matches=n, rival_clusters=0)
     r = localizer.localize(q, params, intrinsics[q.name])
-    assert r.counts["f2p_used"] == 1 and r.counts["p2f_matched_features"] == 6
+    assert r.counts["f2p_used"] == 1 and r.counts["p2f_matched_features"] == n
     assert _correct(r, scene)
     r = localizer.localize(q, LocalizeParams(method="combined"), intrinsics[q.name])
     assert "f2p_used" not in r.counts and _correct(r, scene)
