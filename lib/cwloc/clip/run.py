@@ -5,9 +5,12 @@ set of intrinsics for the clip (given, a movie's metadata, EXIF of a sequence's 
 the median of the per-frame P4Pf focals with every frame re-solved at it), or each frame's
 own focal when it changes (EXIF focals that differ, or ``ClipParams.zoom``); then the
 robust smoother (``smooth``). Frames still ambiguous, in runs between the same places, are
-decided by their evidence pooled over the run (``pool``), then their neighbours by the
-clip's continuity. Each frame's raw result is appended to a results stream as it is done,
-so an interrupted clip resumes where it stopped."""
+decided by their evidence pooled over the run (``pool``), then the frames after and before a
+decided run by the clip's continuity (``_continue``). Each frame's first result (cold or
+tracked) is appended to a results stream as it is done, so an interrupted clip resumes where
+it stopped; the passes over the whole clip (backwards, pooled, the decided runs'
+neighbours) are redone from those results, so a resumed clip's place decisions and poses are
+those of one run through."""
 
 from __future__ import annotations
 
@@ -144,13 +147,17 @@ def localize_clip(
         frames.append(FrameResult(frame, raw))
         if on_frame is not None:
             on_frame(i, total, frame, raw)
+    # The passes over the whole clip start from the frames' first results (the stream's):
+    # a resumed clip redoes them, its place decisions and poses those of one run through.
     report(progress, "tracking backwards", 1.0)
-    _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel)
+    fresh = np.array([f.raw.localized for f in frames], bool)
+    _continue(loc, clip, frames, fresh, -1, intrinsics, params, cp, cancel)
     report(progress, "pooling the ambiguous frames' evidence", 1.0)
-    decisions = _pool_runs(loc, clip, frames, intrinsics, params, cp, stream, cancel)
-    if any(d["decided"] is not None for d in decisions):
-        _keep_place_forward(frames, cp, stream)
-        _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel)
+    fresh[:] = False
+    decisions = _pool_runs(loc, clip, frames, fresh, intrinsics, params, cp, cancel)
+    if fresh.any():
+        _continue(loc, clip, frames, fresh, 1, intrinsics, params, cp, cancel)
+        _continue(loc, clip, frames, fresh, -1, intrinsics, params, cp, cancel)
     report(progress, "smoothing", 1.0)
     fixed, source = (intrinsics, given) if intrinsics else _clip_intrinsics(frames, params, cp)
     _finish(frames, fixed, cp, params)
@@ -214,53 +221,64 @@ def _track_features(loc, photo, params, cp):
     return feats, time.perf_counter() - sift
 
 
-def _track_back(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> None:
-    """Frames not localized before a localized one, tracked backwards from it: a clip that
-    starts on a reused facade (ambiguous cold) is localized once its context comes into view.
-    The images of those frames are read again."""
-    later = np.flatnonzero([f.raw.localized for f in frames])
-    todo = [k for k in range(len(frames)) if not frames[k].raw.localized and len(later)
-            and later[-1] > k]  # fmt: skip
+def _continue(loc, clip, frames, fresh, step, intrinsics, params, cp, cancel) -> None:
+    """Frames not localized next to a localized one, from it in the direction ``step``
+    (-1: backwards, the frames before it; +1: forwards, the frames after it), each in turn,
+    so that a localized frame leads on to the next: an ambiguous frame takes its one
+    candidate the camera can have reached from the neighbour's pose (``_keep_place``), else
+    the frame is tracked from that pose (moved on at the velocity from the neighbour's own
+    neighbour when that one is localized). Only from ``fresh`` neighbours (poses new since
+    the frame was last tried from that side); the frames this localizes become ``fresh``.
+    Backwards, a clip that starts on a reused facade (ambiguous cold) is localized once its
+    context comes into view; forwards, the frames after a run the clip's place decision
+    decided (the first pass tracked them from the pose before the run, if any). The images
+    of those frames are read again."""
+    n = len(frames)
+    order = range(n - 1, -1, -1) if step < 0 else range(n)
+    todo, reach = [], False  # the frames a fresh pose can reach, through frames not localized
+    for k in order:
+        if frames[k].raw.localized:
+            reach = bool(fresh[k])
+        elif reach:
+            todo.append(k)
     if not todo:
         return
     need = {frames[k].frame.index for k in todo}
     grays = {frame.index: gray for frame, gray in clip.frames(skip=set(clip.indices) - need)
              if gray is not None}  # fmt: skip
-    for k in reversed(todo):
+    for k in todo:
         check(cancel)
-        nxt = frames[k + 1].raw
-        if not nxt.localized:
+        near, far = frames[k - step], frames[k - 2 * step] if 0 <= k - 2 * step < n else None
+        if not (fresh[k - step] and near.raw.localized):
             continue
         f = frames[k]
-        if f.raw.status == "ambiguous":  # its cold candidates, from the next frame's pose
-            _keep_place(f.raw, (frames[k + 1].frame.time, nxt.cam_from_world), f.frame.time, cp)
-            if f.raw.localized:
-                if stream is not None:
-                    stream.append(f.raw)
+        prev = (near.frame.time, near.raw.cam_from_world)
+        if f.raw.status == "ambiguous":  # its cold candidates, from the neighbour's pose
+            _keep_place(f.raw, prev, f.frame.time, cp)
+        if not f.raw.localized:
+            before = (far.frame.time, far.raw.cam_from_world) if far and far.raw.localized else None
+            camera = (intrinsics, "given") if intrinsics else (near.raw.intrinsics,
+                                                               near.raw.focal_source)  # fmt: skip
+            t, cpu = time.perf_counter(), time.process_time()
+            photo = Photo(
+                Path(f.frame.file or f.frame.name), clip.width, clip.height, grays[f.frame.index]
+            )
+            raw = _track(loc, photo, f.frame, prev, before, camera, params, cp)
+            raw.timings["total"] = time.perf_counter() - t
+            raw.timings["cpu"] = time.process_time() - cpu
+            if not raw.localized:
                 continue
-        after = frames[k + 2] if k + 2 < len(frames) and frames[k + 2].raw.localized else None
-        camera = (intrinsics, "given") if intrinsics else (nxt.intrinsics, nxt.focal_source)
-        t, cpu = time.perf_counter(), time.process_time()
-        photo = Photo(
-            Path(f.frame.file or f.frame.name), clip.width, clip.height, grays[f.frame.index]
-        )
-        raw = _track(loc, photo, f.frame, (frames[k + 1].frame.time, nxt.cam_from_world),
-                     (after.frame.time, after.raw.cam_from_world) if after else None, camera,
-                     params, cp)  # fmt: skip
-        raw.timings["total"] = time.perf_counter() - t
-        raw.timings["cpu"] = time.process_time() - cpu
-        if not raw.localized:
-            continue
-        raw.photo, raw.reason = f.frame.name, "tracked backwards from the next frame"
-        f.raw = raw
-        if stream is not None:
-            stream.append(raw)
+            side = "next" if step < 0 else "previous"
+            raw.photo, raw.reason = f.frame.name, f"tracked from the {side} frame"
+            f.raw = raw
+        fresh[k] = True
 
 
-def _pool_runs(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> list[dict]:
+def _pool_runs(loc, clip, frames, fresh, intrinsics, params, cp, cancel) -> list[dict]:
     """The frames still ambiguous, in runs between the same places, decided by their
     evidence pooled (``pool``): a decided run's frames localized at its place, each at its
-    hypothesis' tracked pose; the JSON of every run's decision. The images are read again."""
+    hypothesis' tracked pose (and set in ``fresh``); the JSON of every run's decision. The
+    images are read again."""
     ambiguous = [k for k, f in enumerate(frames) if f.raw.status == "ambiguous"]
     if not ambiguous:
         return []
@@ -320,8 +338,7 @@ def _pool_runs(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> lis
             r.inlier_point_ids = model.point_ids[point]
             err = reprojection_errors(cfw, camera, r.inlier_xy, r.inlier_xyz)
             r.mean_reprojection_error = float(err.mean())
-            if stream is not None:
-                stream.append(r)
+            fresh[k] = True
     share = (time.perf_counter() - t) / len(ambiguous), (time.process_time() - cpu) / len(ambiguous)
     for k in ambiguous:  # the pooling's cost, shared by the frames it was for
         timings = frames[k].raw.timings
@@ -329,16 +346,6 @@ def _pool_runs(loc, clip, frames, intrinsics, params, cp, stream, cancel) -> lis
         timings["total"] = timings.get("total", 0.0) + share[0]
         timings["cpu"] = timings.get("cpu", 0.0) + share[1]
     return out
-
-
-def _keep_place_forward(frames: list[FrameResult], cp: ClipParams, stream) -> None:
-    """Each ambiguous frame right after a localized one at the one candidate place the
-    camera can have reached from there (``_keep_place``), in order."""
-    for prev, f in zip(frames, frames[1:], strict=False):
-        if f.raw.status == "ambiguous" and prev.raw.localized:
-            _keep_place(f.raw, (prev.frame.time, prev.raw.cam_from_world), f.frame.time, cp)
-            if f.raw.localized and stream is not None:
-                stream.append(f.raw)
 
 
 def _keep_place(raw: LocalizationResult, last: tuple[float, np.ndarray], now: float,
