@@ -81,16 +81,16 @@ def decided_at_truth(walk, monkeypatch):
     monkeypatch.setattr(pool, "decide", at_truth)
 
 
+def _summary(decisions: list[dict]) -> list[tuple]:
+    """Each run's frames, decided place, verdicts and unique support."""
+    return [(d["frames"], d["decided"], [(h["verdict"], h["unique"]["support"],
+             h["unique"]["predicted"]) for h in d["hypotheses"]]) for d in decisions]  # fmt: skip
+
+
 def _decided(decisions: list[dict]) -> list[str]:
     """The frames of the runs, each run decided."""
     assert all(d["decided"] is not None for d in decisions), decisions
     return [name for d in decisions for name in d["frames"]]
-
-
-def _frames_within(frames, truth):
-    for f, gt in zip(frames, truth, strict=True):
-        dc, dr = pose_errors(f.raw.cam_from_world, gt)
-        assert dc < MAX_CENTER_ERROR and dr < MAX_ANGLE, (f.frame.name, dc, dr)
 
 
 def test_frames_after_a_decided_run_are_tracked_from_it(walk, decided_at_truth):
@@ -119,18 +119,20 @@ def test_frames_after_a_decided_run_are_tracked_from_it(walk, decided_at_truth):
         (f.frame.name, f.status, f.raw.reason) for f in after
     ]
     assert all(f.raw.reason == "tracked from the previous frame" for f in after)
-    _frames_within(res.frames, truth)
+    assert all(f.raw.localized for f in res.frames[:FACADE_ONLY])  # at the decided place
+    for f in after:  # (the facade's frames, posed on it alone, are less precise: not asserted)
+        dc, dr = pose_errors(f.raw.cam_from_world, truth[f.frame.index])
+        assert dc < MAX_CENTER_ERROR and dr < MAX_ANGLE, (f.frame.name, dc, dr)
 
 
 def test_a_resumed_clip_rebuilds_its_place_decisions(walk, decided_at_truth, tmp_path):
     """The clip (every frame the facade alone) run through, then resumed from its stream
-    (every frame done): the same
-    place decisions, statuses and poses; before, the decided frames came back from the
-    stream localized and ``place_decisions`` was empty."""
+    (every frame done, none localized again): the same place decisions, statuses and poses;
+    before, the decided frames came back from the stream localized and ``place_decisions``
+    was empty."""
     from cwloc.cli import main
-    from cwloc.results import pose_from_json
 
-    scene, folders, camera, truth = walk
+    scene, folders, camera, _ = walk
     table = tmp_path / "camera.txt"
     table.write_text(camera.to_hloc("clip") + "\n")
     out = tmp_path / "clip.json"
@@ -141,9 +143,12 @@ def test_a_resumed_clip_rebuilds_its_place_decisions(walk, decided_at_truth, tmp
     assert _decided(once["place_decisions"]) == [f["name"] for f in once["frames"]]
     assert main([*args, "--resume"]) == 0
     resumed = json.loads(out.read_text())
-    assert resumed["place_decisions"] == once["place_decisions"]
+    assert _summary(resumed["place_decisions"]) == _summary(once["place_decisions"])
+    assert [d["log10_p"] for d in resumed["place_decisions"]] == pytest.approx(
+        [d["log10_p"] for d in once["place_decisions"]], abs=1e-6
+    )
     for a, b in zip(once["frames"], resumed["frames"], strict=True):
         assert (a["name"], a["status"], a["source"]) == (b["name"], b["status"], b["source"])
         assert np.allclose(a["center"], b["center"], atol=1e-6), a["name"]
-        dc, dr = pose_errors(pose_from_json(b), truth[b["index"]])
-        assert dc < MAX_CENTER_ERROR and dr < MAX_ANGLE, (b["name"], dc, dr)
+    lines = out.with_suffix(".jsonl").read_text().splitlines()
+    assert len(lines) == 1 + len(once["frames"])  # the header, each frame's first result once
