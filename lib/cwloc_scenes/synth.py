@@ -551,12 +551,20 @@ def camera_params(spec: SceneSpec) -> list[float]:
 
 
 def extract_and_match(database: Path, images_dir: Path, pairs_file: Path, spec: SceneSpec):
-    """Default SIFT (first_octave -1, L1_ROOT) on CPU, one PINHOLE camera; match given pairs."""
+    """Default SIFT (first_octave -1, L1_ROOT) on CPU, one PINHOLE camera; match given pairs.
+
+    The images are entered in the database first, in name order: COLMAP's extraction numbers
+    them as its threads finish, and the triangulation's tracks depend on the numbering, so two
+    builds of one scene differed by a few points (same SIFT, same matches)."""
     import pycolmap
 
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
     reader.camera_params = ",".join(repr(p) for p in camera_params(spec))
+    with pycolmap.Database.open(database):
+        pass  # created, for import_images
+    names = sorted(p.name for p in Path(images_dir).iterdir() if p.is_file())
+    pycolmap.import_images(database, images_dir, pycolmap.CameraMode.SINGLE, names, reader)
     pycolmap.extract_features(
         database,
         images_dir,

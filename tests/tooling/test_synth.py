@@ -197,6 +197,12 @@ def _pixels(scene: synth.Scene) -> dict[str, np.ndarray]:
     return {f.name: cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in files}
 
 
+def _tracks(rec: pycolmap.Reconstruction) -> dict[int, tuple[list, np.ndarray]]:
+    """{point3D id: (its track as sorted (image id, keypoint index), its xyz)}"""
+    return {pid: (sorted((e.image_id, e.point2D_idx) for e in p.track.elements), p.xyz)
+            for pid, p in rec.points3D.items()}  # fmt: skip
+
+
 def test_determinism_and_regeneration(tmp_path):
     a = synth.generate_scene(tmp_path / "a", TINY)
     b = synth.generate_scene(tmp_path / "b", TINY)
@@ -205,7 +211,14 @@ def test_determinism_and_regeneration(tmp_path):
     assert all(np.array_equal(pa[k], pb[k]) for k in pa)
     assert a.gt_file.read_text() == b.gt_file.read_text()
     ma, mb = pycolmap.Reconstruction(a.sparse), pycolmap.Reconstruction(b.sparse)
-    assert ma.num_points3D() == mb.num_points3D() > 0  # seeded RANSAC and triangulation
+    # the same model: images numbered by name (not as the extraction's threads finish), the
+    # two-view RANSAC and the triangulation seeded; the same points with the same tracks
+    for m in (ma, mb):
+        assert [m.images[i].name for i in sorted(m.images)] == synth.image_names(TINY)[0]
+    ta, tb = _tracks(ma), _tracks(mb)
+    assert len(ta) > 0 and ta.keys() == tb.keys()
+    assert all(ta[k][0] == tb[k][0] for k in ta)
+    assert np.allclose([ta[k][1] for k in ta], [tb[k][1] for k in ta], atol=1e-9, rtol=0)
     img, pose, _ = synth.rerender(TINY, "q0.png")
     assert np.array_equal(img, pa["q0.png"])
     assert np.allclose(pose.R, a.gt_poses["q0.png"][0], atol=1e-12)
