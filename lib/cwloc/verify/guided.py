@@ -83,6 +83,8 @@ class Support:
     support: int  # of those, counted: on unique structure, by features no other place claims
     expected: float  # matches chance would give: Σ p_i
     log10_p: float  # log10 P(chance gives ≥ support), the binomial bound (module docstring)
+    cells: int = 0  # photo cells the predicted points fall in: the test's trials
+    cell_support: int = 0  # of those, cells with a counted match
 
     @property
     def rate(self) -> float:
@@ -101,6 +103,8 @@ class Support:
             "expected": round(self.expected, 3),
             "p_value": 10**self.log10_p,
             "log10_p": round(self.log10_p, 2),
+            "cells": self.cells,
+            "cell_support": self.cell_support,
         }
 
 
@@ -268,7 +272,7 @@ def measure_chance(
 
 def evidence(
     index: LocIndex, pred: Prediction, matches: GuidedMatches, fitted: np.ndarray,
-    others_claimed: np.ndarray,
+    others_claimed: np.ndarray, cell: float = 0.0,
 ) -> Evidence:  # fmt: skip
     """Support on unique and on repeated structure, the points in ``fitted`` (the pose's
     inliers) left out. On unique structure only *exclusive* matches count: their feature is
@@ -276,7 +280,8 @@ def evidence(
     :func:`claim_around`) and most predicted points within ``NEIGHBOURHOOD`` × the place
     radius are unique too. Both catch structure the model repeats although its flag missed
     it (an unflagged point amid a reused facade); both only remove matches, so the bound
-    still holds."""
+    still holds. With ``cell`` > 0 the binomial tests count photo cells of that side, not
+    points (:func:`_support`)."""
     keep = ~np.isin(pred.points, fitted)
     found = matches.found[keep]
     repeated = index.point_repeated[pred.points[keep]]
@@ -286,10 +291,17 @@ def evidence(
         share = _repeated_share(index, pred.points, pred.points[keep][amid])
         exclusive[amid[share >= 0.5]] = False
     p_i = 1.0 - (1.0 - pred.chance) ** matches.within[keep]
+    cells = _cells(pred.uv[keep], cell) if cell > 0 else np.arange(int(keep.sum()))
     return Evidence(
-        _support(found[~repeated], exclusive[~repeated], p_i[~repeated]),
-        _support(found[repeated], found[repeated], p_i[repeated]),
+        _support(found[~repeated], exclusive[~repeated], p_i[~repeated], cells[~repeated]),
+        _support(found[repeated], found[repeated], p_i[repeated], cells[repeated]),
     )
+
+
+def _cells(uv: np.ndarray, side: float) -> np.ndarray:
+    """The photo cell of side ``side`` px each projection falls in (an int64 key)."""
+    ij = np.floor(uv / side).astype(np.int64)
+    return ij[:, 0] * (1 << 32) + ij[:, 1]
 
 
 def _repeated_share(index: LocIndex, around: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -311,9 +323,23 @@ def _repeated_share(index: LocIndex, around: np.ndarray, points: np.ndarray) -> 
     return near_repeated / np.maximum(near_total, 1)
 
 
-def _support(found: np.ndarray, counted: np.ndarray, p_i: np.ndarray) -> Support:
+def _support(found: np.ndarray, counted: np.ndarray, p_i: np.ndarray, cells: np.ndarray) -> Support:
+    """The support and its binomial bound, over *cells*: the predicted points that share a
+    photo cell are one trial, found when any of them is counted, by chance with
+    1 − Π (1 − p_i) of its points. Points closer than a SIFT descriptor's footprint are not
+    independent trials: their descriptors are computed from the same pixels, so a photo
+    that resembles the model at one spot (a look-alike shop sign: the same word in the same
+    font) matches all of them at once; cells are independent trials, the bound holds for
+    them (Hoeffding 1956)."""
     n, k = len(found), int(counted.sum())
     expected = float(p_i.sum())
-    return Support(
-        n, int(found.sum()), k, expected, log10_binom_sf(k, n, expected / n) if n else 0.0
-    )
+    if not n:
+        return Support(0, 0, 0, 0.0, 0.0)
+    if len(np.unique(cells)) == n:  # a cell per point: the points' own test
+        return Support(n, int(found.sum()), k, expected, log10_binom_sf(k, n, expected / n), n, k)
+    keys, cell = np.unique(cells, return_inverse=True)
+    stay = np.bincount(cell, np.log1p(-np.minimum(p_i, 1.0 - 1e-12)), minlength=len(keys))
+    p_cell = -np.expm1(stay)
+    hit = int(np.count_nonzero(np.bincount(cell, counted, minlength=len(keys))))
+    log10_p = log10_binom_sf(hit, len(keys), float(p_cell.mean()))
+    return Support(n, int(found.sum()), k, expected, log10_p, len(keys), hit)

@@ -438,8 +438,10 @@ def verify_place(
     for i, h in enumerate(hyps):
         others = [preds[j].claimed for j in range(len(hyps)) if j != i]
         claimed = np.unique(np.concatenate(others)) if others else np.zeros(0, np.int64)
-        h.evidence = evidence(index, preds[i], matches[i], h.point[h.fitted], claimed)
-        h.guided_evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed)
+        cell = CLAIM_CELL * p.verify_radius
+        h.evidence = evidence(index, preds[i], matches[i], h.point[h.fitted], claimed, cell)
+        h.guided_evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed,
+                                     cell)  # fmt: skip
     level = math.log10(p.verify_alpha / (2 * len(hyps)))  # log10 α / 2H
     ps = {id(h): (h.evidence.unique.log10_p, h.evidence.repeated.log10_p) for h in hyps}
     supported = [h for h in hyps if min(ps[id(h)]) <= level]
