@@ -21,6 +21,15 @@ against photo features drawn at random; point i, with m_i features in its radius
 by chance with p_i = 1 − (1 − q)^m_i. The count of chance matches is then Poisson-binomial,
 and its tail beyond the mean is bounded by the binomial's with p = mean p_i (Hoeffding
 1956, Theorem 4): ``p_value`` = P(Bin(n, p̄) ≥ k) bounds the chance of support this strong.
+*Trials in photo cells* (``evidence``'s ``cell``; the place check passes one for a pose
+fitted to matches on unique structure, ``places.trial_cell``): points whose projections
+share a cell are matched to features whose descriptors are computed from the same pixels,
+and where RANSAC aligned the model on the photo they are found together or not at all.
+The point count's binomial assumes them independent and is far too small where the photo
+resembles the model at one spot (realistic seed 5's negative n000: a shop sign with the
+model's word in the model's font, TOYS, 17 points found around its 29 inliers, log10 p
+−7.0 by points at a level of −4.3). A cell is found when any of its points is counted, by
+chance with 1 − Π (1 − p_i) of its points; the cells are the independent trials.
 
 Support is counted apart on points the model repeats at another place
 (``LocIndex.point_repeated``) and on the others ("unique"): at a reused facade both twins

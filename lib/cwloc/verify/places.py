@@ -87,7 +87,8 @@ CLAIM_COUNT = 3  # a place claims the features with this many of its inliers and
 CLAIM_CELL = 3.0  # measured on the realistic streets (BENCH_STREET seeds 0-4, cw and global):
 # at 1 a twin kept unique support from its unflagged points on the photo's reused facade
 # (global wrote a no-context photo 9 m off, turned 180°, seed 1); at 3 no wrong pose, for 5
-# of cw's 110 context photos (ambiguous instead)
+# of cw's 110 context photos (ambiguous instead). The same cells are the binomial tests'
+# trials at a pose fitted to unique matches (``trial_cell``)
 LOOK_ALIKE_QUERIES = 64  # matches on repeated structure whose look-alikes are searched
 # (evenly sampled from the best pose's inliers, then its guided matches)
 TRANSFER_MIN = 4  # look-alike pairs a rigid map between two places needs (3 fix it)
@@ -409,6 +410,19 @@ def repeated_region(
     return np.union1d(fitted, around)
 
 
+def trial_cell(index: LocIndex, h: Candidate, p: LocalizeParams) -> float:
+    """The side of the photo cells ``h``'s binomial tests count as trials (``guided._support``):
+    ``CLAIM_CELL`` × ``verify_radius`` when its pose was fitted to matches on unique
+    structure, else 0 (each point a trial). RANSAC aligned the model to the photo where
+    those matches stand, so the points around them are found together or not at all: a
+    photo that resembles the model at one spot (a shop sign with the model's word in the
+    model's font) is matched there point after point. A pose refitted on repeated
+    structure alone (:func:`held_out`) was not aligned on its unique points: they stay
+    trials of their own (measured on the realistic streets, module docstring)."""
+    fitted = h.point[h.fitted] if h.fitted is not None else h.point[h.inliers]
+    return CLAIM_CELL * p.verify_radius if (~index.point_repeated[fitted]).any() else 0.0
+
+
 def explains_its_unique(h: Candidate) -> bool:
     """Whether the place finds its unique points at a rate its repeated points make
     plausible (module docstring; the constants above)."""
@@ -438,7 +452,7 @@ def verify_place(
     for i, h in enumerate(hyps):
         others = [preds[j].claimed for j in range(len(hyps)) if j != i]
         claimed = np.unique(np.concatenate(others)) if others else np.zeros(0, np.int64)
-        cell = CLAIM_CELL * p.verify_radius
+        cell = trial_cell(index, h, p)
         h.evidence = evidence(index, preds[i], matches[i], h.point[h.fitted], claimed, cell)
         h.guided_evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed,
                                      cell)  # fmt: skip
