@@ -18,7 +18,8 @@ matches counted: every other place of the facade is a hypothesis too, tested ali
 
 *Decision*, at false-alarm rate α (``verify_alpha``) per photo. Each of the 2H positive
 tests (H hypotheses; unique and repeated structure) is made at α / 2H: by Bonferroni, the
-chance that a pose whose support chance explains passes any of them is at most α.
+chance that a pose whose support chance explains passes any of them is at most α. At a pose
+fitted to unique matches the tests' trials are photo cells, not points (:func:`trial_cell`).
 
 - No hypothesis supported beyond chance: ``not_localized`` (a weak or wrong pose).
 - The *decided* place: the one whose unique structure is found beyond chance, the
@@ -418,9 +419,10 @@ def trial_cell(index: LocIndex, h: Candidate, p: LocalizeParams) -> float:
     photo that resembles the model at one spot (a shop sign with the model's word in the
     model's font) is matched there point after point. A pose refitted on repeated
     structure alone (:func:`held_out`) was not aligned on its unique points: they stay
-    trials of their own (measured on the realistic streets, module docstring)."""
-    fitted = h.point[h.fitted] if h.fitted is not None else h.point[h.inliers]
-    return CLAIM_CELL * p.verify_radius if (~index.point_repeated[fitted]).any() else 0.0
+    trials of their own (measured on the realistic streets: README, "Never a silent wrong
+    camera")."""
+    unique_fit = (~index.point_repeated[h.point[h.fitted]]).any()  # h.fitted: set by guide
+    return CLAIM_CELL * p.verify_radius if unique_fit else 0.0
 
 
 def explains_its_unique(h: Candidate) -> bool:
