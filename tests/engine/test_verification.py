@@ -33,6 +33,33 @@ def test_binomial_tails_are_exact():
     assert log10_binom_sf(300, 1000, 1e-3) < -300  # no underflow to 0: a finite margin
 
 
+def test_points_sharing_a_photo_cell_are_one_trial():
+    """``guided._support`` over cells: 100 predicted points, chance 0.02 each, four to a
+    cell. Twelve found in three cells (a look-alike sign matched point after point) are
+    strong evidence as points and chance as cells; twelve found in twelve cells stay strong;
+    a cell per point is the points' own test."""
+    from cwloc.verify.guided import _support
+
+    def tail(k, n, p):
+        return math.log10(sum(math.comb(n, j) * p**j * (1 - p) ** (n - j) for j in range(k, n + 1)))
+
+    n, q = 100, 0.02
+    p_i, cells = np.full(n, q), np.arange(n) // 4
+    p_cell = 1 - (1 - q) ** 4
+    clumped, spread = np.zeros(n, bool), np.zeros(n, bool)
+    clumped[:12] = True  # cells 0, 1, 2 whole
+    spread[::4][:12] = True  # one point in each of cells 0..11
+    as_points = _support(clumped, clumped, p_i, np.arange(n))
+    assert math.isclose(as_points.log10_p, tail(12, n, q), rel_tol=1e-9)
+    assert as_points.log10_p < -6
+    for found, hit in ((clumped, 3), (spread, 12)):
+        s = _support(found, found, p_i, cells)
+        assert (s.predicted, s.support, s.cells, s.cell_support) == (n, 12, 25, hit)
+        assert math.isclose(s.log10_p, tail(hit, 25, p_cell), rel_tol=1e-9)
+    assert _support(clumped, clumped, p_i, cells).log10_p > -1
+    assert _support(spread, spread, p_i, cells).log10_p < -6
+
+
 @pytest.fixture(scope="module")
 def photo(scene, localizer, intrinsics):
     """A query with unique context: its features, camera and the cw matches."""
