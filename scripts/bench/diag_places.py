@@ -77,8 +77,8 @@ def _observe():
         seen["verdict"] = verdict
         return verdict
 
-    def evidence(index, pred, matches, fitted, claimed):
-        ev = original_evidence(index, pred, matches, fitted, claimed)
+    def evidence(index, pred, matches, fitted, claimed, cell=0.0):
+        ev = original_evidence(index, pred, matches, fitted, claimed, cell)
         keep = ~np.isin(pred.points, fitted)
         found = matches.found[keep] & ~index.point_repeated[pred.points[keep]]
         lost = int((found & np.isin(matches.feature[keep], claimed)).sum())
