@@ -344,9 +344,9 @@ def _support(found: np.ndarray, counted: np.ndarray, p_i: np.ndarray, cells: np.
     expected = float(p_i.sum())
     if not n:
         return Support(0, 0, 0, 0.0, 0.0)
-    if len(np.unique(cells)) == n:  # a cell per point: the points' own test
-        return Support(n, int(found.sum()), k, expected, log10_binom_sf(k, n, expected / n), n, k)
     keys, cell = np.unique(cells, return_inverse=True)
+    if len(keys) == n:  # a cell per point: the points' own test
+        return Support(n, int(found.sum()), k, expected, log10_binom_sf(k, n, expected / n), n, k)
     stay = np.bincount(cell, np.log1p(-np.minimum(p_i, 1.0 - 1e-12)), minlength=len(keys))
     p_cell = -np.expm1(stay)
     hit = int(np.count_nonzero(np.bincount(cell, counted, minlength=len(keys))))
