@@ -47,6 +47,7 @@ class ClipRow:
     interpolated: int = 0
     lost: int = 0
     tracked: int = 0
+    tracked_after_cold: int = 0  # of those, tracked after a cold attempt (``_continue``)
     within: float = 0.0  # share of all frames with a final pose within (GOOD_M, GOOD_DEG)
     twins_raw: int = 0
     twins_final: int = 0
@@ -59,7 +60,7 @@ class ClipRow:
     jitter_truth: float = float("nan")
     reprojection_before: float = float("nan")  # median px
     reprojection_after: float = float("nan")
-    tracked_cpu: list = field(default_factory=list)  # s per tracked frame
+    tracked_cpu: list = field(default_factory=list)  # s per tracked frame (with its cold attempt)
     tracked_wall: list = field(default_factory=list)
     cold_cpu: list = field(default_factory=list)  # s per frame localized cold alone
     cold_wall: list = field(default_factory=list)
@@ -118,9 +119,10 @@ def measure(loc: Localizer, clip: GeneratedClip, seed: int) -> ClipRow:
                 dc, dr = pose_errors(f.cam_from_world, gt)
                 row.centre_final.append(dc)
                 row.angle_final.append(dr)
-        if f.tracked and f.raw.localized:
+        if f.tracked and f.raw.localized:  # the frame's whole cost, a cold attempt's too
             row.tracked_cpu.append(f.raw.timings["cpu"])
             row.tracked_wall.append(f.raw.timings["total"])
+            row.tracked_after_cold += "earlier" in f.raw.timings
     row.within = good / len(res.frames)
     raw_ok = np.array([f.raw.localized for f in res.frames])
     fin_ok = np.array([f.cam_from_world is not None for f in res.frames])
@@ -162,7 +164,8 @@ def _p95(v) -> float:
 
 
 def clip_table(rows: list[ClipRow]) -> str:
-    head = ["seed", "clip", "frames", "localized / interp. / lost", "tracked",
+    head = ["seed", "clip", "frames", "localized / interp. / lost",
+            "tracked (after a cold attempt)",
             f"within {GOOD_M:g} m, {GOOD_DEG:g}°", "at a twin (raw / final)",
             "centre m median / p95 raw", "smoothed", "rotation ° median / p95 raw", "smoothed",
             "jitter m/s² raw / smoothed / truth", "reproj. px before / after",
@@ -172,7 +175,8 @@ def clip_table(rows: list[ClipRow]) -> str:
     for r in rows:
         out.append([
             str(r.seed), r.kind, str(r.frames), f"{r.localized} / {r.interpolated} / {r.lost}",
-            str(r.tracked), f"{100 * r.within:.0f} %", f"{r.twins_raw} / {r.twins_final}",
+            f"{r.tracked} ({r.tracked_after_cold})", f"{100 * r.within:.0f} %",
+            f"{r.twins_raw} / {r.twins_final}",
             f"{fmt(_med(r.centre_raw))} / {fmt(_p95(r.centre_raw))}",
             f"{fmt(_med(r.centre_final))} / {fmt(_p95(r.centre_final))}",
             f"{fmt(_med(r.angle_raw))} / {fmt(_p95(r.angle_raw))}",
@@ -231,7 +235,9 @@ def section_clip(b, seeds: tuple[int, ...] = SEEDS, key: str = "clip") -> None:
             f"12 fps, the clip's camera given; method cw with its place check, the clip "
             f"defaults (`ClipParams`). *raw*: each frame's own pose (localized frames); "
             f"*smoothed*: the robust smoother's; *cold alone*: every {COLD_EVERY}th frame "
-            "localized without tracking (its CPU and wall time are the cold column). Jitter: "
+            "localized without tracking (its CPU and wall time are the cold column); a "
+            "tracked frame's time counts its cold attempt when it had one (tracked after a "
+            "cold attempt: a frame `_continue` tracked from a localized neighbour). Jitter: "
             "RMS of the camera centre's second difference over consecutive frames, m/s² (the "
             "pan's camera stands still: its true jitter is 0, no ratio is taken). "
             "The machine was shared (2 cores, other jobs running).",

@@ -11,11 +11,12 @@ localization, the tracker's guided matching and RANSAC, the stream):
 - frames the cold pass does not localize after a decided run are tracked forwards from the
   decided pose (frames 0-2 the facade alone, then frames 3-4 as rendered, their cold
   localization made to fail: else frame 3 is localized cold and decides frames 0-2 by
-  continuity);
+  continuity), their cost that of the cold attempt and the tracking;
 - a resumed clip (all five frames the facade alone) rebuilds its place decisions and poses:
   those of one run through."""
 
 import json
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -103,9 +104,14 @@ def test_frames_after_a_decided_run_are_tracked_from_it(walk, decided_at_truth):
     scene, folders, camera, truth = walk
     loc = Localizer.open(scene.root)
     cold = loc.localize
+    spent = {}  # frame index: CPU seconds of its cold localization
 
     def cold_fails_after_the_facade(photo, params, intrinsics=None, **kw):
-        if int(Path(photo.path).stem[-4:]) >= FACADE_ONLY:  # e.g. blurred by a fast move
+        index = int(Path(photo.path).stem[-4:])
+        if index >= FACADE_ONLY:  # localized cold, its pose lost (e.g. blurred by a fast move)
+            cpu = time.process_time()
+            cold(photo, params, intrinsics, **kw)
+            spent[index] = time.process_time() - cpu
             return LocalizationResult(Path(photo.path).name, "not_localized", reason="no pose")
         return cold(photo, params, intrinsics, **kw)
 
@@ -119,6 +125,10 @@ def test_frames_after_a_decided_run_are_tracked_from_it(walk, decided_at_truth):
         (f.frame.name, f.status, f.raw.reason) for f in after
     ]
     assert all(f.raw.reason == "tracked from the previous frame" for f in after)
+    for f in after:  # a frame's cost counts its cold attempt too, and names it apart
+        t = f.raw.timings
+        assert t["earlier_cpu"] >= spent[f.frame.index] > 0, (f.frame.name, t)
+        assert t["cpu"] >= t["earlier_cpu"] and t["total"] >= t["earlier"] + t["tracking"], t
     assert all(f.raw.localized for f in res.frames[:FACADE_ONLY])  # at the decided place
     for f in after:  # (the facade's frames, posed on it alone, are less precise: not asserted)
         dc, dr = pose_errors(f.raw.cam_from_world, truth[f.frame.index])

@@ -264,12 +264,17 @@ def _continue(loc, clip, frames, fresh, step, intrinsics, params, cp, cancel) ->
                 Path(f.frame.file or f.frame.name), clip.width, clip.height, grays[f.frame.index]
             )
             raw = _track(loc, photo, f.frame, prev, before, camera, params, cp)
-            raw.timings["total"] = time.perf_counter() - t
-            raw.timings["cpu"] = time.process_time() - cpu
-            if not raw.localized:
+            so_far = f.raw.timings.get("total", 0.0), f.raw.timings.get("cpu", 0.0)
+            total = so_far[0] + time.perf_counter() - t, so_far[1] + time.process_time() - cpu
+            if not raw.localized:  # a tracking that failed is the frame's cost too
+                f.raw.timings["total"], f.raw.timings["cpu"] = total
                 continue
             side = "next" if step < 0 else "previous"
             raw.photo, raw.reason = f.frame.name, f"tracked from the {side} frame"
+            # the frame's whole cost, and apart what it cost before this tracking (its cold
+            # localization, its share of the pooling, trackings that failed)
+            raw.timings["total"], raw.timings["cpu"] = total
+            raw.timings["earlier"], raw.timings["earlier_cpu"] = so_far
             f.raw = raw
         fresh[k] = True
 
