@@ -130,15 +130,20 @@ def test_the_same_frame_again_is_not_more_evidence(walk):
     assert pooled.log10_p == pytest.approx(once.log10_p)
 
 
-def test_a_facade_alone_is_not_decided_by_pooling(walk):
-    index, feats, starts, true, camera, truth, corners = walk
+def _facade_alone(feats, truth, corners, camera) -> list[Features]:
+    """Each frame's features inside the aimed facade's bounding box in it."""
     cam = camera.to_pycolmap()
-    facade = []
+    out = []
     for ft, gt in zip(feats, truth, strict=True):
         quad = np.asarray(cam.img_from_cam(corners @ gt[:, :3].T + gt[:, 3]), np.float64)
-        lo, hi = quad.min(0), quad.max(0)  # the facade's bounding box in the frame
-        inside = np.flatnonzero(((ft.xy >= lo) & (ft.xy <= hi)).all(1))
-        facade.append(_subset(ft, inside))
+        inside = np.flatnonzero(((ft.xy >= quad.min(0)) & (ft.xy <= quad.max(0))).all(1))
+        out.append(_subset(ft, inside))
+    return out
+
+
+def test_a_facade_alone_is_not_decided_by_pooling(walk):
+    index, feats, starts, true, camera, truth, corners = walk
+    facade = _facade_alone(feats, truth, corners, camera)
     tracks = _track(index, facade, starts, camera)
     for f in range(len(facade)):
         assert _decide(index, tracks, [f]).decided is None
@@ -149,3 +154,53 @@ def test_a_facade_alone_is_not_decided_by_pooling(walk):
     for t in tracks:
         alone = _decide(index, [t], list(range(len(facade))))
         assert alone.decided is None, (alone.evidence[0].unique, alone.level)
+
+
+@pytest.fixture(scope="module")
+def unique_flagged(walk):
+    """(the index with every point on a unique surface flagged repeated, the run's start
+    poses: the true place's, then the twin's whose model holds its facade alone)."""
+    from dataclasses import replace
+
+    from cwloc.params import LocalizeParams
+    from cwloc.verify.guided import predict
+    from cwloc_scenes.street import THREE_PLACES, build_street
+    from cwloc_scenes.synth import World, off_surface_points
+
+    index, _, starts, true, camera, _, _ = walk
+    street = build_street(THREE_PLACES)
+    surfaces = list(zip(street.world.surfaces, street.unique, street.design, strict=True))
+    unique = World([s for s, u, _ in surfaces if u], [], {})
+    on_unique = ~off_surface_points(unique, index.model.xyz, 0.25)
+    flagged = replace(index, point_repeated=index.point_repeated | on_unique)
+    # the twin whose start pose predicts the fewest points off the reused facades
+    reused = World([s for s, u, d in surfaces if d >= 0 and not u], [], {})
+    xyz = index.model.xyz
+    off = [off_surface_points(reused, xyz[predict(index, s, camera, LocalizeParams()).points],
+                              0.25).sum() for s in starts]  # fmt: skip
+    alone = min((h for h in range(len(starts)) if h != true), key=lambda h: off[h])
+    return flagged, [starts[true], starts[alone]]
+
+
+def test_a_unique_neighbour_flagged_repeated_is_evidence_against_a_twin(walk, unique_flagged):
+    """The index flags a unique facade's points repeated when they have look-alikes
+    elsewhere (generic window parts): on the benchmark street of seed 1, 99 % of the walk's
+    unique neighbour's points, and the whole walk stayed lost. Here every point on the
+    scene's unique surfaces is flagged so (the generator's ground truth), and the run is
+    between the true place and the twin whose model holds the facade alone (nothing where
+    the frame shows the neighbours, as seed 1's twin at the end of its row). The true place
+    predicts that structure where the twin predicts none: relative to the run's places it
+    is not repeated, it is found beyond chance and decides the run (before, the index's
+    flag alone said repeated, and the run stayed ambiguous). Frames of the facade alone
+    (the same flags) are still not decided: the neighbours' structure is not in them."""
+    _, feats, _, _, camera, truth, corners = walk
+    flagged, starts = unique_flagged
+    tracks = _track(flagged, feats, starts, camera)
+    d = _decide(flagged, tracks, list(range(len(feats))))
+    assert d.decided == 0 and d.log10_p <= d.level, (d.log10_p, d.level, d.verdicts)
+    assert d.verdicts == ["decided", "ruled out"]
+    for s, gt in zip(tracks[0], truth, strict=True):
+        assert np.linalg.norm(projection_center(s.cam_from_world) - projection_center(gt)) < 0.25
+    facade = _facade_alone(feats, truth, corners, camera)
+    alone = _decide(flagged, _track(flagged, facade, starts, camera), list(range(len(facade))))
+    assert alone.decided is None, (alone.log10_p, alone.level, alone.verdicts)

@@ -9,6 +9,19 @@ on repeated structure only: both twins explain those, and the unique points stay
 the pose never saw. The run ends where a hypothesis is lost or a frame's cold candidate
 stands at none of them (the frames after it start a new run).
 
+*Repeated relative to the run's places* (``shared``). The index flags a point repeated
+when a look-alike of it stands anywhere in the model at another place; between the run's
+places it is repeated only where another hypothesis' pose predicts model structure (in the
+convex hull of its predicted points' projections: its look-alike may be there). A flagged
+point outside every other place's region is structure none of them explains, evidence
+like a unique point: a unique facade whose points have look-alikes elsewhere (generic
+window parts) beside a twin with nothing at the same spot (the end of its row). A run of
+one place keeps the flag. A region by the places' predicted points alone (3 projections
+in the 3 × 3 cells of ``places.CLAIM_CELL`` × ``verify_radius`` around a point, as
+``guided.claim_around``) has holes where the two copies' models hold different points: on
+the benchmark street of seed 2 the walk's twin across the street was decided there, on
+its copy-only points of the reused facade (3 frames, then 6 more by continuity).
+
 *Pooling.* At each frame's fitted pose the points predicted visible are matched again
 (``guided_matches``). Over the run a model point counts once, not once per frame: the same
 point re-found in the next frame is not new evidence (on the realistic streets' clips a
@@ -17,7 +30,7 @@ same unrelated feature. Each point is judged in one frame, chosen before its mat
 looked at: the one where its projection is nearest the image centre; found or not there,
 and by chance with that frame's p_i = 1 − (1 − q)^m (``guided``). Unique support counts the
 found points whose feature no other hypothesis claims in that frame (``evidence``), nor the
-hypothesis' own repeated structure (``places.repeated_region``): what
+region of the hypothesis' own (shared) repeated structure (``places.repeated_region``): what
 a twin posed on the same facade would claim, whether or not the run has that twin among
 its hypotheses (a run of one place has no other to claim it).
 
@@ -34,8 +47,9 @@ the region the facade's repeated matches explain: they do not count."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 from cwloc.cw.index import LocIndex
@@ -68,9 +82,13 @@ class Sighting:
     fit_point: np.ndarray
     pred: Prediction
     found: GuidedMatches
-    claimed: np.ndarray
-    region: np.ndarray  # the features its repeated structure explains (``repeated_region``)
     offset: np.ndarray  # per predicted point: pixels from the image centre to its projection
+    # set by ``relate`` once every hypothesis of the frame is posed:
+    shared: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # per predicted
+    # point: repeated structure relative to the run's places (``shared``)
+    region: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # the features
+    # its shared structure explains (``repeated_region``)
+    claimed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 @dataclass
@@ -98,16 +116,49 @@ class RunDecision:
         }
 
 
+def shared(index: LocIndex, pred: Prediction, others: list[np.ndarray]) -> np.ndarray:
+    """Per point of ``pred``: repeated structure relative to the run's places. Flagged
+    repeated (``LocIndex.point_repeated``) and, when the run has other places, projected
+    inside the region another place's pose predicts model structure in: the convex hull of
+    its predicted points' projections (``others``), since a model samples its surfaces
+    sparsely and the two copies of a facade hold different points of it. A flagged point
+    outside every other place's region is structure none of them explains: a unique facade
+    whose points have look-alikes elsewhere (generic window parts; on the benchmark street
+    of seed 1, 99 % of the walk's unique neighbour's points are flagged), evidence like a
+    unique point."""
+    flag = index.point_repeated[pred.points]
+    if not others:
+        return flag
+    inside = np.zeros(len(pred.uv), bool)
+    for uv in others:
+        inside |= _in_hull(uv, pred.uv)
+    return flag & inside
+
+
+def _in_hull(corners: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Whether each of ``uv`` lies in the convex hull of ``corners`` (on no edge's outer side)."""
+    if len(corners) < 3 or not len(uv):
+        return np.zeros(len(uv), bool)
+    hull = cv2.convexHull(corners.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    if len(hull) < 3:
+        return np.zeros(len(uv), bool)
+    a, edge = hull, np.roll(hull, -1, axis=0) - hull
+    cross = edge[:, 0] * (uv[:, 1, None] - a[:, 1]) - edge[:, 1] * (uv[:, 0, None] - a[:, 0])
+    return (cross >= 0).all(1) | (cross <= 0).all(1)
+
+
 def sight(
-    index: LocIndex, feats: Features, prior: np.ndarray, previous: np.ndarray | None,
-    dt: float, camera: Intrinsics, p: LocalizeParams, cp: ClipParams,
+    index: LocIndex, feats: Features, prior: np.ndarray, pred: Prediction,
+    fit_on: np.ndarray, previous: np.ndarray | None, dt: float, camera: Intrinsics,
+    p: LocalizeParams, cp: ClipParams,
 ) -> Sighting | None:  # fmt: skip
-    """The hypothesis in this frame from its ``prior`` pose (``previous``: its pose in the
-    frame ``dt`` seconds away, None in the run's first frame), or None when it is lost (too
-    few inliers on repeated structure, or beyond the speed bound)."""
+    """The hypothesis in this frame from its ``prior`` pose and what it predicts (``pred``;
+    ``previous``: its pose in the frame ``dt`` seconds away, None in the run's first
+    frame), its pose fitted to the matches of the points ``fit_on`` (per predicted point:
+    its repeated structure relative to the run's places); None when it is lost (too few
+    inliers, or beyond the speed bound). ``relate`` completes it."""
     everything = np.arange(len(feats.xy))
     desc = feats.descriptors
-    pred = predict(index, prior, camera, p)
     if len(pred.points) < p.min_inliers:
         return None
     measure_chance(index, pred, desc, everything, p)
@@ -115,7 +166,7 @@ def sight(
     for radius in [cp.track_radius, *wide]:
         found = guided_matches(index, pred, feats.xy, desc, everything,
                                replace(p, verify_radius=radius))  # fmt: skip
-        fit = found.found & index.point_repeated[pred.points]
+        fit = found.found & fit_on
         xy, xyz = feats.xy[found.feature[fit]], index.model.xyz[pred.points[fit]]
         pose = estimate_pose(xy, xyz, camera, False, p)
         why = _unconfirmed(pose, len(xy), prior if previous is None else previous,
@@ -131,10 +182,19 @@ def sight(
     usable = np.setdiff1d(everything, fit_feature)
     measure_chance(index, check, desc, usable, p)
     near = guided_matches(index, check, feats.xy, desc, usable, p)
-    region = repeated_region(fit_feature, near, feats.xy, p)
-    claimed = np.union1d(check.claimed, region)
     offset = np.linalg.norm(check.uv - [camera.width / 2, camera.height / 2], axis=1)
-    return Sighting(cfw, fit_feature, fit_point, check, near, claimed, region, offset)
+    return Sighting(cfw, fit_feature, fit_point, check, near, offset)
+
+
+def relate(index: LocIndex, step: list[Sighting], photo_xy: np.ndarray, p: LocalizeParams):
+    """Each hypothesis' sighting of one frame against the others': its points' repeated
+    structure relative to them (``shared``), the features that structure explains
+    (``repeated_region``) and the features it claims."""
+    for s in step:
+        s.shared = shared(index, s.pred, [o.pred.uv for o in step if o is not s])
+        on_shared = replace(s.found, repeated_features=s.found.feature[s.found.found & s.shared])
+        s.region = repeated_region(s.fit_feature, on_shared, photo_xy, p)
+        s.claimed = np.union1d(s.pred.claimed, s.region)
 
 
 def track_hypotheses(
@@ -145,22 +205,28 @@ def track_hypotheses(
     """Each start pose tracked through the frames (``feats``, at ``times``) as long as every
     one of them is and every cold candidate centre of the frame (``candidates``) stands
     within the place radius of one of them (the frame is ambiguous between the same
-    places): per hypothesis its sightings, all of one length."""
+    places): per hypothesis its sightings, all of one length. In each frame a hypothesis'
+    pose is fitted to its matches on structure repeated relative to the others (``shared``,
+    at their prior poses)."""
     tracks: list[list[Sighting]] = [[] for _ in starts]
     for f, (ft, t) in enumerate(zip(feats, times, strict=True)):
+        priors, dt = list(starts), max(abs(t - times[f - 1]), 1e-6) if f else 0.0
+        for h in range(len(starts) if f else 0):
+            prev = tracks[h][-1].cam_from_world
+            before = tracks[h][-2].cam_from_world if f >= 2 else None
+            priors[h] = extrapolate(prev, before, t - times[f - 1],
+                                    times[f - 1] - times[f - 2] if f >= 2 else 0)  # fmt: skip
+        preds = [predict(index, prior, camera, p)
+                 for prior, camera in zip(priors, cameras, strict=True)]  # fmt: skip
         step = []
-        for h, (start, camera) in enumerate(zip(starts, cameras, strict=True)):
-            if f == 0:
-                s = sight(index, ft, start, None, 0.0, camera, p, cp)
-            else:
-                prev = tracks[h][-1].cam_from_world
-                before = tracks[h][-2].cam_from_world if f >= 2 else None
-                dt = t - times[f - 1]
-                prior = extrapolate(prev, before, dt, times[f - 1] - times[f - 2] if f >= 2 else 0)
-                s = sight(index, ft, prior, prev, max(abs(dt), 1e-6), camera, p, cp)
+        for h, (pred, camera) in enumerate(zip(preds, cameras, strict=True)):
+            fit_on = shared(index, pred, [o.uv for o in preds if o is not pred])
+            previous = tracks[h][-1].cam_from_world if f else None
+            s = sight(index, ft, priors[h], pred, fit_on, previous, dt, camera, p, cp)
             if s is None:
                 return tracks
             step.append(s)
+        relate(index, step, ft.xy, p)
         centres = np.array([projection_center(s.cam_from_world) for s in step])
         if any(np.linalg.norm(centres - c, axis=1).min() > index.place_radius
                for c in candidates[f]):  # fmt: skip
@@ -191,7 +257,8 @@ def pooled_evidence(index: LocIndex, track: list[Sighting], others: list[list[Si
     """One hypothesis' evidence over its sightings (module docstring): each point once, as
     the frame where its projection is nearest the image centre sees it, the features the
     other hypotheses claim in that frame, and those its own repeated structure explains,
-    not counted for it. ``evidence`` takes one chance
+    not counted for it; its repeated structure relative to the others' (``shared``), the
+    index's flag when there are none. ``evidence`` takes one chance
     q per prediction: each point's m is restated at the run's largest q so that
     1 − (1 − q)^m is its own frame's p_i."""
     stride = 1 + max([int(s.found.feature.max(initial=-1)) for s in track]
@@ -214,7 +281,8 @@ def pooled_evidence(index: LocIndex, track: list[Sighting], others: list[list[Si
     m = np.log1p(-np.minimum(p_i, 1 - 1e-12)) / math.log1p(-min(q, 1 - 1e-12)) if q > 0 else p_i
     matches = GuidedMatches(found[first], feature[first], np.zeros(0, np.int64), m)
     fitted = np.unique(np.concatenate([s.fit_point for s in track]))
-    return evidence(index, pooled, matches, fitted, claimed)
+    repeated = np.concatenate([s.shared for s in track])[first] if others else None
+    return evidence(index, pooled, matches, fitted, claimed, repeated=repeated)
 
 
 def decide(tracks: list[list[Sighting]], index: LocIndex, frames: list[int], runs: int,

@@ -281,7 +281,7 @@ def measure_chance(
 
 def evidence(
     index: LocIndex, pred: Prediction, matches: GuidedMatches, fitted: np.ndarray,
-    others_claimed: np.ndarray, cell: float = 0.0,
+    others_claimed: np.ndarray, cell: float = 0.0, repeated: np.ndarray | None = None,
 ) -> Evidence:  # fmt: skip
     """Support on unique and on repeated structure, the points in ``fitted`` (the pose's
     inliers) left out. On unique structure only *exclusive* matches count: their feature is
@@ -290,14 +290,17 @@ def evidence(
     radius are unique too. Both catch structure the model repeats although its flag missed
     it (an unflagged point amid a reused facade); both only remove matches, so the bound
     still holds. With ``cell`` > 0 the binomial tests count photo cells of that side, not
-    points (:func:`_support`)."""
+    points (:func:`_support`). ``repeated`` (per predicted point) replaces the index's flag
+    (``LocIndex.point_repeated``) as what is repeated structure: the clip's pooled decision
+    takes it relative to the places it decides between (``clip.pool``)."""
+    flag = index.point_repeated[pred.points] if repeated is None else repeated
     keep = ~np.isin(pred.points, fitted)
     found = matches.found[keep]
-    repeated = index.point_repeated[pred.points[keep]]
+    repeated = flag[keep]
     exclusive = found & ~repeated & ~np.isin(matches.feature[keep], others_claimed)
     amid = np.flatnonzero(exclusive)
     if len(amid):
-        share = _repeated_share(index, pred.points, pred.points[keep][amid])
+        share = _repeated_share(index, pred.points, flag, pred.points[keep][amid])
         exclusive[amid[share >= 0.5]] = False
     p_i = 1.0 - (1.0 - pred.chance) ** matches.within[keep]
     cells = _cells(pred.uv[keep], cell) if cell > 0 else np.arange(int(keep.sum()))
@@ -313,15 +316,18 @@ def _cells(uv: np.ndarray, side: float) -> np.ndarray:
     return ij[:, 0] * (1 << 32) + ij[:, 1]
 
 
-def _repeated_share(index: LocIndex, around: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Share of repeated points among ``around`` near each of ``points``: in the 3 × 3 × 3
-    grid cells of side ``NEIGHBOURHOOD`` × the place radius around it."""
+def _repeated_share(
+    index: LocIndex, around: np.ndarray, repeated: np.ndarray, points: np.ndarray
+) -> np.ndarray:  # fmt: skip
+    """Share of repeated points (``repeated``, per point of ``around``) among ``around``
+    near each of ``points``: in the 3 × 3 × 3 grid cells of side ``NEIGHBOURHOOD`` × the
+    place radius around it."""
     side = NEIGHBOURHOOD * index.place_radius
     weights = np.array([1 << 42, 1 << 21, 1])  # cell coordinates stay far below 2^20
     cells = np.floor(index.model.xyz[around] / side).astype(np.int64) @ weights
     flat, inverse = np.unique(cells, return_inverse=True)  # sorted cell keys
     total = np.bincount(inverse, minlength=len(flat))
-    repeated = np.bincount(inverse, index.point_repeated[around], minlength=len(flat))
+    repeated = np.bincount(inverse, repeated, minlength=len(flat))
     base = np.floor(index.model.xyz[points] / side).astype(np.int64) @ weights
     offsets = np.stack(np.meshgrid(*[(-1, 0, 1)] * 3), -1).reshape(-1, 3) @ weights
     want = base[:, None] + offsets  # (n, 27) the 3 × 3 × 3 cells around each point
