@@ -24,7 +24,7 @@ from cwloc.errors import CwlocError
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 5
+FORMAT_VERSION = 6
 _DIGEST_MEMO = "digests.json"
 _RACY_NS = 2_000_000_000  # 2 s: coarser than any file system's timestamp tick
 

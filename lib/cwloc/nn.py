@@ -1,6 +1,6 @@
 """Nearest-neighbour search and match bookkeeping shared by every matcher (Díaz & Fowlkes,
 Li et al., Cheng et al.): the query photo's kd-tree, CSR gathers, one match per feature/point,
-row norms."""
+row norms, 3D grid neighbourhoods."""
 
 from __future__ import annotations
 
@@ -52,3 +52,24 @@ def unique_pairs(feature: np.ndarray, point: np.ndarray, distance: np.ndarray):
     first = np.r_[True, (feature[1:] != feature[:-1]) | (point[1:] != point[:-1])]
     first = first[: len(feature)]  # no pairs: no first entry either
     return feature[first], point[first], distance[first]
+
+
+def grid_counts(
+    xyz: np.ndarray, weights: np.ndarray, at: np.ndarray, side: float
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(points, their summed ``weights``) among ``xyz`` in the 3 × 3 × 3 grid cells of side
+    ``side`` around each position of ``at``: one sort of int64 cell keys (coordinates stay far
+    below 2^20 cells)."""
+    scale = np.array([1 << 42, 1 << 21, 1])
+    cells = np.floor(xyz / side).astype(np.int64) @ scale
+    flat, inverse = np.unique(cells, return_inverse=True)  # sorted cell keys
+    total = np.bincount(inverse, minlength=len(flat))
+    weighted = np.bincount(inverse, weights, minlength=len(flat))
+    base = np.floor(at / side).astype(np.int64) @ scale
+    offsets = np.stack(np.meshgrid(*[(-1, 0, 1)] * 3), -1).reshape(-1, 3) @ scale
+    want = base[:, None] + offsets  # (n, 27) the cells around each position
+    if not len(flat):
+        return np.zeros(len(at), np.int64), np.zeros(len(at))
+    cell = np.clip(np.searchsorted(flat, want), 0, len(flat) - 1)
+    hit = flat[cell] == want
+    return np.where(hit, total[cell], 0).sum(1), np.where(hit, weighted[cell], 0).sum(1)

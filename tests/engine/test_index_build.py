@@ -35,7 +35,8 @@ def test_place_check_flags_unchanged_by_the_faster_build(builds):
 
 def test_lazy_look_alike_search_flags_as_searching_every_point(builds):
     """repetition.py skips the look-alike search of points whose neighbourhoods are decided
-    without them: its flags are those of the definition, every point searched."""
+    without them: its look-alike flags are those of the definition, every point searched,
+    and the repeated points are among them."""
     model, fast, *_ = builds
     views, starts = csr(model.view_point, np.arange(model.num_views), model.num_points)
     idx, d2 = fast.flann.knnSearch(fast.descriptors[views[starts[:-1]]], repetition.NEIGHBOURS,
@@ -48,7 +49,12 @@ def test_lazy_look_alike_search_flags_as_searching_every_point(builds):
     k = repetition.SMOOTH_NEIGHBOURS
     near, _ = tree.knnSearch(xyz.astype(np.float32), k, params={"checks": 4 * k})
     flags = direct[near].mean(1) >= repetition.SMOOTH_SHARE
-    np.testing.assert_array_equal(fast.point_repeated, flags)
+    cv2.setRNGSeed(fast.params.cluster_seed)
+    lazy, _ = repetition.looks_alike(fast.flann, fast.descriptors, model.view_point,
+                                     views[starts[:-1]], xyz, fast.place_radius,
+                                     fast.params.nn_checks)  # fmt: skip
+    np.testing.assert_array_equal(lazy, flags)
+    assert fast.point_repeated.any() and not (fast.point_repeated & ~flags).any()
 
 
 def test_v_nn_is_an_upper_bound_of_the_exact_distance(builds):

@@ -13,15 +13,30 @@ ones. Look-alikes of a reused facade's points lie at a median distance of 92–9
 unique facade's points on other facades at 113–124 (10 % quantiles 44–54 against 75–89). At
 120 and smoothed over 32 neighbours at share 0.3, 28–56 % (median 40 %) of unique-facade
 points stay flagged and 95–97 % of reused-facade points. Look-alikes on the same facade (a
-window grid) still count: a pose shifted by one window spacing is another place too."""
+window grid) still count: a pose shifted by one window spacing is another place too.
+
+*Copies* (Díaz & Fowlkes' repeated structure is a facade built twice, not a texture): brick,
+window frames and dentils have look-alikes on every facade, a reused facade has in addition its
+arrangement at the other place. A point is *copied* when a look-alike y of it and look-alikes y′,
+y″ of two of its neighbours x′, x″ (``COPY_NEAR``–``COPY_FAR`` × the place radius from it) form
+a triangle congruent to (x, x′, x″) within ``COPY_TOLERANCE`` × the place radius: three pairs
+of one rigid map (a triangle: its angle at x within ``COPY_ANGLE`` of a line's is not one),
+where generic parts' look-alikes lie scattered over the model. A flagged point
+stays *repeated* only with a copied point in its neighbourhood (the 3 × 3 × 3 grid cells of
+side ``COPY_REGION`` × the place radius around it): a reused facade is repeated as a whole,
+including its points whose twin the model lacks, and a unique facade of generic parts is not.
+Measured on the realistic streets (``BENCH_STREET`` seeds 0–4, ground truth of which surface
+each point lies on): see ``COPY_REGION``."""
 
 from __future__ import annotations
 
 import logging
+import math
 
 import cv2
 import numpy as np
 
+from cwloc.nn import grid_counts, row_norms
 from cwloc.progress import ProgressFn
 
 log = logging.getLogger(__name__)
@@ -35,6 +50,17 @@ SMOOTH_SHARE = 0.3  # a point is on repeated structure if this share of its neig
 # undecided neighbourhoods, until every point's flag is decided; the flags are those of the
 # search of every point, bit for bit. 85 % of the points are searched on the 1M-view scene.
 ROUND = 0.05
+_COPY_BLOCK = 2048  # points whose copy tests are vectorized at once
+COPY_CANDIDATES = 4  # look-alike points kept per searched point, nearest descriptors first
+COPY_NEIGHBOURS = 16  # neighbours x′ a point's copy is tested with
+COPY_NEAR, COPY_FAR = 0.4, 1.0  # × the place radius: their distance from the point, beyond the
+# periods of generic parts (window bays are 2.3–3.4 m, the place radius 3.7–4.3 m on the streets)
+COPY_TOLERANCE = 0.02  # × the place radius: congruent triangles' sides agree within it
+COPY_ANGLE = 30.0  # degrees: the triangle's angle at the point is within [30°, 150°]: points
+# near one line keep their distances under maps that are not rigid (a column of windows of
+# the same floor heights in a facade of another bay pitch)
+COPY_CELL = 0.2  # × the place radius: neighbours are drawn from one searched point per cell
+COPY_REGION = 1 / 3  # × the place radius: grid cells of a copied point's region. TODO numbers
 
 
 def repeated_points(
@@ -47,7 +73,30 @@ def repeated_points(
     checks: int = 64,
     progress: ProgressFn | None = None,
 ) -> np.ndarray:
-    """(P,) bool: the point lies on structure repeated at another place."""
+    """(P,) bool: the point lies on structure repeated at another place: it looks alike
+    (:func:`looks_alike`) with a copied point (:func:`copied`) in its region."""
+    alike, look_alikes = looks_alike(flann, descriptors, view_point, first_view, xyz, radius,
+                                     checks, progress)  # fmt: skip
+    copy = copied(xyz, look_alikes, radius)
+    region, _ = grid_counts(xyz[copy], np.zeros(int(copy.sum())), xyz, COPY_REGION * radius)
+    repeated = alike & (region > 0)
+    log.info("repeated structure: %d of %d points (%d look alike, %d copied)", repeated.sum(),
+             len(xyz), alike.sum(), copy.sum())  # fmt: skip
+    return repeated
+
+
+def looks_alike(
+    flann: cv2.flann_Index,
+    descriptors: np.ndarray,
+    view_point: np.ndarray,
+    first_view: np.ndarray,
+    xyz: np.ndarray,
+    radius: float,
+    checks: int = 64,
+    progress: ProgressFn | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """((P,) bool: a look-alike stands at another place, smoothed; (P, COPY_CANDIDATES) the
+    look-alikes of the points searched, −1 past the last and for the points not searched)."""
     num = len(xyz)
     k = min(SMOOTH_NEIGHBOURS, num)
     tree = cv2.flann_Index(xyz.astype(np.float32), {"algorithm": 1, "trees": 1})
@@ -55,10 +104,12 @@ def repeated_points(
     near = np.maximum(near, 0)
     need = int(np.argmax(np.arange(k + 1) / k >= SMOOTH_SHARE))  # repeated neighbours needed
     direct, searched = np.zeros(num, dtype=bool), np.zeros(num, dtype=bool)
+    look_alikes = np.full((num, COPY_CANDIDATES), -1, np.int64)
     todo = np.arange(0, num, 2)
     while len(todo):
-        direct[todo] = _look_alike(flann, descriptors, view_point, first_view[todo], xyz[todo],
-                                   xyz, radius, checks)  # fmt: skip
+        look_alikes[todo] = _look_alike(flann, descriptors, view_point, first_view[todo],
+                                        xyz[todo], xyz, radius, checks)  # fmt: skip
+        direct[todo] = look_alikes[todo, 0] >= 0
         searched[todo] = True
         known = searched[near]
         hits = (known & direct[near]).sum(1)
@@ -69,10 +120,55 @@ def repeated_points(
         todo = np.sort(np.argpartition(-score, n - 1)[:n]) if n else todo[:0]
         if progress is not None:
             progress(f"{searched.mean():.0%} of the points searched", 1.0 - undecided.mean())
-    smoothed = hits >= need
-    log.info("repeated structure: %d of %d points (%d directly; %d searched)", smoothed.sum(),
-             num, direct.sum(), searched.sum())  # fmt: skip
-    return smoothed
+    log.debug("look-alikes: %d directly, %d searched of %d", direct.sum(), searched.sum(), num)
+    return hits >= need, look_alikes
+
+
+def copied(xyz: np.ndarray, look_alikes: np.ndarray, radius: float) -> np.ndarray:
+    """(P,) bool: the point's neighbourhood stands congruent at another place (module
+    docstring). ``look_alikes``: (P, COPY_CANDIDATES) point ids, −1 for none."""
+    have = np.flatnonzero(look_alikes[:, 0] >= 0)
+    out = np.zeros(len(xyz), dtype=bool)
+    if len(have) < 3:
+        return out
+    cell = np.floor(xyz[have] / (COPY_CELL * radius)).astype(np.int64)
+    _, first = np.unique(cell, axis=0, return_index=True)
+    pool = have[np.sort(first)]  # one searched point with look-alikes per cell
+    tree = cv2.flann_Index(xyz[pool].astype(np.float32), {"algorithm": 1, "trees": 1})
+    k = min(4 * COPY_NEIGHBOURS, len(pool))
+    near, d2 = tree.knnSearch(xyz[have].astype(np.float32), k, params={"checks": 4 * k})
+    dist = np.sqrt(np.maximum(d2, 0))
+    ring = (near >= 0) & (dist >= COPY_NEAR * radius) & (dist <= COPY_FAR * radius)
+    pos = np.argsort(~ring, axis=1, kind="stable")[:, :COPY_NEIGHBOURS]
+    ring = np.take_along_axis(ring, pos, 1)
+    nbr = np.where(ring, pool[np.maximum(np.take_along_axis(near, pos, 1), 0)], -1)
+    tol = COPY_TOLERANCE * radius
+    for s in range(0, len(have), _COPY_BLOCK):
+        x, n = have[s : s + _COPY_BLOCK], nbr[s : s + _COPY_BLOCK]
+        y, yn = look_alikes[x], look_alikes[np.maximum(n, 0)]  # (b, C), (b, K, C)
+        ok_y, ok_n = y >= 0, (yn >= 0) & (n >= 0)[:, :, None]
+        dx = row_norms(xyz[np.maximum(n, 0)] - xyz[x][:, None])  # (b, K) |x′ − x|
+        dy = row_norms(xyz[np.maximum(yn, 0)][:, None] - xyz[np.maximum(y, 0)][:, :, None, None])
+        # (b, C, K, C): |y′ − y| = |x′ − x| for the pair (x, y) and the pair (x′, y′)
+        side = (np.abs(dy - dx[:, None, :, None]) < tol) & ok_y[:, :, None, None] & ok_n[:, None]
+        rows, a = np.nonzero(side.any(3).sum(2) >= 2)  # (x, y) with two neighbours agreeing
+        agree = side[rows, a]  # (m, K, C)
+        yr = xyz[np.maximum(yn[rows], 0)]  # (m, K, C, 3)
+        xr = xyz[np.maximum(n[rows], 0)]  # (m, K, 3)
+        third = (
+            np.abs(
+                row_norms(yr[:, :, :, None, None] - yr[:, None, None])
+                - row_norms(xr[:, :, None] - xr[:, None])[:, :, None, :, None]
+            )
+            < tol
+        )
+        arm = xr - xyz[x[rows]][:, None]  # (m, K, 3) x′ − x
+        arm /= np.maximum(row_norms(arm), 1e-12)[:, :, None]
+        wide = np.abs(np.einsum("mki,mli->mkl", arm, arm)) <= math.cos(math.radians(COPY_ANGLE))
+        third &= wide[:, :, None, :, None]  # a triangle, not three points on a line (x′ ≠ x″)
+        triangle = (agree[:, :, :, None, None] & agree[:, None, None] & third).any((1, 2, 3, 4))
+        out[x[rows[triangle]]] = True
+    return out
 
 
 def _look_alike(
@@ -85,9 +181,15 @@ def _look_alike(
     radius: float,
     checks: int,
 ) -> np.ndarray:
-    """Whether some view of another point farther than ``radius`` has a descriptor within
-    ``MAX_DISTANCE`` of each of ``views`` (each the first view of a point at ``view_xyz``)."""
+    """(n, COPY_CANDIDATES) the look-alikes of each of ``views`` (each the first view of a
+    point at ``view_xyz``), −1 past the last: distinct points farther than ``radius`` with a
+    view within ``MAX_DISTANCE``, nearest descriptors first."""
     idx, d2 = flann.knnSearch(descriptors[views], NEIGHBOURS, params={"checks": checks})
-    other = view_point[np.maximum(idx, 0)]
+    other = view_point[np.maximum(idx, 0)].astype(np.int64)
     far = np.linalg.norm(xyz[other] - view_xyz[:, None], axis=2) > radius
-    return (far & (idx >= 0) & (np.sqrt(np.maximum(d2, 0)) <= MAX_DISTANCE)).any(1)
+    ok = far & (idx >= 0) & (np.sqrt(np.maximum(d2, 0)) <= MAX_DISTANCE)
+    earlier = np.triu(np.ones((NEIGHBOURS, NEIGHBOURS), dtype=bool), 1)  # [i, j]: i before j
+    again = ((other[:, :, None] == other[:, None]) & ok[:, :, None] & earlier).any(1)
+    ok &= ~again
+    pos = np.argsort(~ok, axis=1, kind="stable")[:, :COPY_CANDIDATES]
+    return np.where(np.take_along_axis(ok, pos, 1), np.take_along_axis(other, pos, 1), -1)

@@ -47,7 +47,7 @@ import numpy as np
 
 from cwloc.cw.index import LocIndex, csr
 from cwloc.model.camera import Intrinsics, projection_center
-from cwloc.nn import best_per, gather, row_norms
+from cwloc.nn import best_per, gather, grid_counts, row_norms
 from cwloc.params import LocalizeParams
 
 CHANCE_DRAWS = 4000  # (predicted view, photo feature) pairs drawn at random to measure q
@@ -322,20 +322,10 @@ def _repeated_share(
     """Share of repeated points (``repeated``, per point of ``around``) among ``around``
     near each of ``points``: in the 3 × 3 × 3 grid cells of side ``NEIGHBOURHOOD`` × the
     place radius around it."""
-    side = NEIGHBOURHOOD * index.place_radius
-    weights = np.array([1 << 42, 1 << 21, 1])  # cell coordinates stay far below 2^20
-    cells = np.floor(index.model.xyz[around] / side).astype(np.int64) @ weights
-    flat, inverse = np.unique(cells, return_inverse=True)  # sorted cell keys
-    total = np.bincount(inverse, minlength=len(flat))
-    repeated = np.bincount(inverse, repeated, minlength=len(flat))
-    base = np.floor(index.model.xyz[points] / side).astype(np.int64) @ weights
-    offsets = np.stack(np.meshgrid(*[(-1, 0, 1)] * 3), -1).reshape(-1, 3) @ weights
-    want = base[:, None] + offsets  # (n, 27) the 3 × 3 × 3 cells around each point
-    at = np.clip(np.searchsorted(flat, want), 0, len(flat) - 1)
-    hit = flat[at] == want
-    near_total = np.where(hit, total[at], 0).sum(1)
-    near_repeated = np.where(hit, repeated[at], 0).sum(1)
-    return near_repeated / np.maximum(near_total, 1)
+    xyz = index.model.xyz
+    total, flagged = grid_counts(xyz[around], repeated, xyz[points],
+                                 NEIGHBOURHOOD * index.place_radius)  # fmt: skip
+    return flagged / np.maximum(total, 1)
 
 
 def _support(found: np.ndarray, counted: np.ndarray, p_i: np.ndarray, cells: np.ndarray) -> Support:
