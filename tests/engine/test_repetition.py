@@ -1,7 +1,7 @@
 """The copy test of ``cw/repetition.py`` on constructed point sets: a neighbourhood whose
 look-alikes stand congruent at another place is copied; one whose look-alikes lie scattered
-over the model (generic parts: brick, window frames) is not, nor a copy that does not keep
-its distances (a different arrangement of the same parts)."""
+over the model (generic parts: brick, window frames) is not, nor the same parts arranged at
+another scale."""
 
 import numpy as np
 
@@ -38,14 +38,16 @@ def test_a_rigid_copy_is_copied_and_scattered_look_alikes_are_not():
     assert repetition.copied(xyz, generic, RADIUS)[:n].mean() < 0.05
 
 
-def test_a_copy_that_does_not_keep_distances_is_not_copied():
-    """The same parts in another arrangement: the look-alikes of a facade's points on a
-    facade stretched by half again along the street (window bays of 1.5 × the pitch; at
-    1.2 × about a quarter of the points still find a congruent triangle)."""
+def test_a_similar_arrangement_that_does_not_keep_distances_is_not_copied():
+    """The same parts arranged at another scale (a facade's look-alikes on a facade half
+    again as large): distances change by half, no triangle is congruent. (A map that keeps
+    one direction, a stretch along the street only, keeps the distances of points above one
+    another: such near-degenerate triangles still pass, so the test tells copies from
+    scattered look-alikes, not from every non-rigid arrangement; see cw/repetition.py.)"""
     rng = np.random.default_rng(1)
     n = 400
     here = _facade(rng, n, np.array([0.0, 0.0, 0.0]))
-    stretched = here * [1.0, 1.5, 1.0] + [0.0, 40.0, 0.0]
-    xyz = np.r_[here, stretched]
+    larger = here * [1.0, 1.5, 1.5] + [0.0, 40.0, 0.0]
+    xyz = np.r_[here, larger]
     links = np.r_[_links(n, n + np.arange(n)), np.full((n, 4), -1)]
     assert repetition.copied(xyz, links, RADIUS)[:n].mean() < 0.05

@@ -20,21 +20,23 @@ window frames and dentils have look-alikes on every facade, a reused facade has 
 arrangement at the other place. A point is *copied* when a look-alike y of it and look-alikes y′,
 y″ of two of its neighbours x′, x″ (``COPY_NEAR``–``COPY_FAR`` × the place radius from it) form
 a triangle congruent to (x, x′, x″) within ``COPY_TOLERANCE`` × the place radius: three pairs
-of one rigid map (a triangle: its angle at x within ``COPY_ANGLE`` of a line's is not one),
-where generic parts' look-alikes lie scattered over the model. A flagged point
+of one rigid map, where generic parts' look-alikes lie scattered over the model. A flagged point
 stays *repeated* only with a copied point in its neighbourhood (the 3 × 3 × 3 grid cells of
 side ``COPY_REGION`` × the place radius around it): a reused facade is repeated as a whole,
 including its points whose twin the model lacks, and a unique facade of generic parts is not.
 Measured on the realistic streets (``BENCH_STREET`` seeds 0–4, ground truth of which surface
-each point lies on; ``scripts/bench/flags.py``): flagged are 87–93 % of the reused facades'
-points (95–99 % looked alike) and 15–31 % of the unique facades' (27–52 % looked alike): the
+each point lies on; ``scripts/bench/flags.py``): flagged are 91–96 % of the reused facades'
+points (95–99 % looked alike) and 20–40 % of the unique facades' (27–52 % looked alike): the
 visible unique structure of most context photos the place check called ambiguous was flagged
-whole (e.g. 90 of 90 points on a photo 81 % unique)."""
+whole (e.g. 90 of 90 points on a photo 81 % unique). The triangles are not required to be wide:
+points above one another keep their distances under a stretch along the street (a facade of
+the same floors and another bay pitch counts as a copy); requiring an angle of 30° at x
+flagged 2–3 % fewer reused points and the place check then wrote 2 wrong poses on seeds 0–1
+from the unflagged ones."""
 
 from __future__ import annotations
 
 import logging
-import math
 
 import cv2
 import numpy as np
@@ -59,9 +61,6 @@ COPY_NEIGHBOURS = 16  # neighbours x′ a point's copy is tested with
 COPY_NEAR, COPY_FAR = 0.4, 1.0  # × the place radius: their distance from the point, beyond the
 # periods of generic parts (window bays are 2.3–3.4 m, the place radius 3.7–4.3 m on the streets)
 COPY_TOLERANCE = 0.02  # × the place radius: congruent triangles' sides agree within it
-COPY_ANGLE = 30.0  # degrees: the triangle's angle at the point is within [30°, 150°]: points
-# near one line keep their distances under maps that are not rigid (a column of windows of
-# the same floor heights in a facade of another bay pitch)
 COPY_CELL = 0.2  # × the place radius: neighbours are drawn from one searched point per cell
 COPY_REGION = 1 / 3  # × the place radius: the grid cells of a copied point's region
 
@@ -165,10 +164,7 @@ def copied(xyz: np.ndarray, look_alikes: np.ndarray, radius: float) -> np.ndarra
             )
             < tol
         )
-        arm = xr - xyz[x[rows]][:, None]  # (m, K, 3) x′ − x
-        arm /= np.maximum(row_norms(arm), 1e-12)[:, :, None]
-        wide = np.abs(np.einsum("mki,mli->mkl", arm, arm)) <= math.cos(math.radians(COPY_ANGLE))
-        third &= wide[:, :, None, :, None]  # a triangle, not three points on a line (x′ ≠ x″)
+        third &= ~np.eye(agree.shape[1], dtype=bool)[None, :, None, :, None]  # x′ ≠ x″
         triangle = (agree[:, :, :, None, None] & agree[:, None, None] & third).any((1, 2, 3, 4))
         out[x[rows[triangle]]] = True
     return out
