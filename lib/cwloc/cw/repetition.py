@@ -26,9 +26,10 @@ side ``COPY_REGION`` × the place radius around it): a reused facade is repeated
 including its points whose twin the model lacks, and a unique facade of generic parts is not.
 Measured on the realistic streets (``BENCH_STREET`` seeds 0–4, ground truth of which surface
 each point lies on; ``scripts/bench/flags.py``): flagged are 91–96 % of the reused facades'
-points (95–99 % looked alike) and 20–40 % of the unique facades' (27–52 % looked alike): the
-visible unique structure of most context photos the place check called ambiguous was flagged
-whole (e.g. 90 of 90 points on a photo 81 % unique). The triangles are not required to be wide:
+points (95–99 % looked alike) and 20–40 % of the unique facades' (27–52 % looked alike). Of
+the 14 context photos of seeds 0–1 that cw's place check called ambiguous with no unique
+support, 9 had most of their visible unique-facade points flagged (90 of 90 on a photo 81 %
+unique) by the look-alike flag alone. The triangles are not required to be wide:
 points above one another keep their distances under a stretch along the street (a facade of
 the same floors and another bay pitch counts as a copy); requiring an angle of 30° at x
 flagged 2–3 % fewer reused points and the place check then wrote 2 wrong poses on seeds 0–1
