@@ -15,7 +15,7 @@ import numpy as np
 
 from cwloc import cache
 from cwloc.cw.clustering import covisibility, spectral_clusters
-from cwloc.cw.repetition import repeated_points
+from cwloc.cw.repetition import looks_alike, repeated_points
 from cwloc.model.camera import Intrinsics
 from cwloc.model.reader import ModelPaths, SfmModel, load_model
 from cwloc.params import IndexParams
@@ -189,8 +189,9 @@ def build_index(
     first_view = first_view[0][first_view[1][:-1]]
     radius = place_radius(model)
     cv2.setRNGSeed(params.cluster_seed)  # its 3D tree: flags independent of the v_NN search
-    repeated = repeated_points(flann, desc, model.view_point, first_view, model.xyz, radius,
-                               params.nn_checks, repeated_progress)  # fmt: skip
+    alike = looks_alike(flann, desc, model.view_point, first_view, model.xyz, radius,
+                        params.nn_checks, repeated_progress)  # fmt: skip
+    repeated = repeated_points(*alike, model.xyz, radius)
     repeated_progress("repeated structure", 1.0)
     index = LocIndex(
         model, key, params, image_cluster, view_cluster, nn, cluster_views, cluster_start,

@@ -67,19 +67,11 @@ COPY_REGION = 1 / 3  # × the place radius: the grid cells of a copied point's r
 
 
 def repeated_points(
-    flann: cv2.flann_Index,
-    descriptors: np.ndarray,
-    view_point: np.ndarray,
-    first_view: np.ndarray,
-    xyz: np.ndarray,
-    radius: float,
-    checks: int = 64,
-    progress: ProgressFn | None = None,
-) -> np.ndarray:
+    alike: np.ndarray, look_alikes: np.ndarray, xyz: np.ndarray, radius: float
+) -> np.ndarray:  # fmt: skip
     """(P,) bool: the point lies on structure repeated at another place: it looks alike
-    (:func:`looks_alike`) with a copied point (:func:`copied`) in its region."""
-    alike, look_alikes = looks_alike(flann, descriptors, view_point, first_view, xyz, radius,
-                                     checks, progress)  # fmt: skip
+    (``alike``, ``look_alikes``: :func:`looks_alike`) with a copied point (:func:`copied`)
+    in its region."""
     copy = copied(xyz, look_alikes, radius)
     region, _ = grid_counts(xyz[copy], np.zeros(int(copy.sum())), xyz, COPY_REGION * radius)
     repeated = alike & (region > 0)
