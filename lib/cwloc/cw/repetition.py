@@ -147,19 +147,25 @@ def copied(xyz: np.ndarray, look_alikes: np.ndarray, radius: float) -> np.ndarra
         # (b, C, K, C): |y′ − y| = |x′ − x| for the pair (x, y) and the pair (x′, y′)
         side = (np.abs(dy - dx[:, None, :, None]) < tol) & ok_y[:, :, None, None] & ok_n[:, None]
         rows, a = np.nonzero(side.any(3).sum(2) >= 2)  # (x, y) with two neighbours agreeing
-        agree = side[rows, a]  # (m, K, C)
-        yr = xyz[np.maximum(yn[rows], 0)]  # (m, K, C, 3)
-        xr = xyz[np.maximum(n[rows], 0)]  # (m, K, 3)
+        if not len(rows):
+            continue
+        # the agreeing pairs (x′, y′) of each (x, y), packed first: (m, A), A the most of a row
+        agree = side[rows, a].reshape(len(rows), -1)  # (m, K·C)
+        first = np.argsort(~agree, axis=1, kind="stable")[:, : agree.sum(1).max()]
+        valid = np.take_along_axis(agree, first, 1)
+        k, c = np.divmod(first, yn.shape[2])  # x′'s neighbour slot, y′'s look-alike slot
+        m = np.arange(len(rows))[:, None]
+        xr = xyz[np.maximum(n[rows][m, k], 0)]  # (m, A, 3)
+        yr = xyz[np.maximum(yn[rows][m, k, c], 0)]
+        # the third side |y″ − y′| = |x″ − x′|, for two pairs of distinct neighbours x′ ≠ x″
         third = (
             np.abs(
-                row_norms(yr[:, :, :, None, None] - yr[:, None, None])
-                - row_norms(xr[:, :, None] - xr[:, None])[:, :, None, :, None]
+                row_norms(yr[:, :, None] - yr[:, None]) - row_norms(xr[:, :, None] - xr[:, None])
             )
             < tol
         )
-        third &= ~np.eye(agree.shape[1], dtype=bool)[None, :, None, :, None]  # x′ ≠ x″
-        triangle = (agree[:, :, :, None, None] & agree[:, None, None] & third).any((1, 2, 3, 4))
-        out[x[rows[triangle]]] = True
+        third &= valid[:, :, None] & valid[:, None] & (k[:, :, None] != k[:, None])
+        out[x[rows[third.any((1, 2))]]] = True
     return out
 
 
