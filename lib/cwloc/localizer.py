@@ -42,6 +42,7 @@ TOP = 5  # clusters / images listed in a result
 # points; P3P and P4Pf need 3 and 4), so that the pose is more than the sample it was solved
 # from.
 WEAK_MIN_DISTINCT = 6
+DEGENERATE_REFITS = 3  # RANSAC runs again without a degenerate pose's inliers (``_fit_pose``)
 
 
 class Hooks:
@@ -245,7 +246,7 @@ class Localizer:
         t = time.perf_counter()
         xy, xyz = feats.xy[matches.feature], self.model.xyz[matches.point]
         estimate_focal = source == "estimated"
-        pose = estimate_pose(xy, xyz, camera, estimate_focal, params)
+        pose = _fit_pose(xy, xyz, matches.point, camera, estimate_focal, params)
         result.timings["ransac"] = time.perf_counter() - t
         result.counts["ransac_inliers"] = 0 if pose is None else pose.num_inliers
         report(progress, "place check", 0.9)
@@ -284,6 +285,36 @@ class Localizer:
         result.inlier_point_ids = self.model.point_ids[points[inl]]
         err = reprojection_errors(pose.cam_from_world, pose.intrinsics, xy[inl], xyz[inl])
         result.mean_reprojection_error = float(err.mean())
+
+
+def _fit_pose(
+    xy: np.ndarray, xyz: np.ndarray, points: np.ndarray, camera: Intrinsics,
+    estimate_focal: bool, params: LocalizeParams,
+) -> PoseEstimate | None:  # fmt: skip
+    """RANSAC's pose (Alg. 4). Inliers fewer than ``WEAK_MIN_DISTINCT`` distinct as points or
+    as pixels constrain no pose: one point matched at co-located keypoints, or the copies of
+    a reused facade's point standing in line with the camera and matched at one feature
+    (counted as 10-15 inliers of 1-3 distinct on the realistic streets). RANSAC then runs
+    again without them, ``DEGENERATE_REFITS`` times at most."""
+    keep = np.arange(len(xy))
+    pose = estimate_pose(xy, xyz, camera, estimate_focal, params)
+    for _ in range(DEGENERATE_REFITS):
+        if (
+            pose is None
+            or distinct_inliers(points[keep][pose.inlier_mask], xy[keep][pose.inlier_mask])
+            >= WEAK_MIN_DISTINCT
+        ):
+            break
+        rest = keep[~pose.inlier_mask]
+        again = estimate_pose(xy[rest], xyz[rest], camera, estimate_focal, params)
+        if again is None:
+            break
+        keep, pose = rest, again
+    if pose is None or len(keep) == len(xy):
+        return pose
+    mask = np.zeros(len(xy), dtype=bool)
+    mask[keep[pose.inlier_mask]] = True
+    return PoseEstimate(pose.cam_from_world, pose.intrinsics, mask, pose.focal_estimated)
 
 
 def _not_a_hypothesis(

@@ -300,8 +300,8 @@ def evidence(
     exclusive = found & ~repeated & ~np.isin(matches.feature[keep], others_claimed)
     amid = np.flatnonzero(exclusive)
     if len(amid):
-        share = _repeated_share(index, pred.points, flag, pred.points[keep][amid])
-        exclusive[amid[share >= 0.5]] = False
+        at = index.model.xyz[pred.points[keep][amid]]
+        exclusive[amid[repeated_share(index, pred.points, flag, at) >= 0.5]] = False
     p_i = 1.0 - (1.0 - pred.chance) ** matches.within[keep]
     cells = _cells(pred.uv[keep], cell) if cell > 0 else np.arange(int(keep.sum()))
     return Evidence(
@@ -316,14 +316,13 @@ def _cells(uv: np.ndarray, side: float) -> np.ndarray:
     return ij[:, 0] * (1 << 32) + ij[:, 1]
 
 
-def _repeated_share(
-    index: LocIndex, around: np.ndarray, repeated: np.ndarray, points: np.ndarray
+def repeated_share(
+    index: LocIndex, around: np.ndarray, repeated: np.ndarray, at: np.ndarray
 ) -> np.ndarray:  # fmt: skip
     """Share of repeated points (``repeated``, per point of ``around``) among ``around``
-    near each of ``points``: in the 3 × 3 × 3 grid cells of side ``NEIGHBOURHOOD`` × the
-    place radius around it."""
-    xyz = index.model.xyz
-    total, flagged = grid_counts(xyz[around], repeated, xyz[points],
+    near each position of ``at``: in the 3 × 3 × 3 grid cells of side ``NEIGHBOURHOOD`` ×
+    the place radius around it (0 where there are none)."""
+    total, flagged = grid_counts(index.model.xyz[around], repeated, at,
                                  NEIGHBOURHOOD * index.place_radius)  # fmt: skip
     return flagged / np.maximum(total, 1)
 

@@ -2,7 +2,8 @@
 
 *Hypotheses* are every place the photo may show: the method's best pose; the best pose on
 the matches it leaves out; and one pose per place where the look-alikes of its matches on
-repeated structure stand, its inliers and its guided matches (:func:`look_alike_places`).
+repeated structure stand, its inliers and its guided matches (:func:`look_alike_places`),
+each kept unless an earlier one sees the same view (:func:`same_view`).
 Each is verified by guided matching
 (``guided.py``): support on unique and on repeated structure, against what chance gives.
 
@@ -26,14 +27,17 @@ fitted to unique matches the tests' trials are photo cells, not points (:func:`t
   strongest by p-value. It is reported when every other supported place is *ruled out*:
   by its positive evidence, relative (its p-value ≤ α / 2H × the other place's own
   unique-support p-value: a reused facade's points the model holds at one copy only leak
-  unique support to a twin, so the decided place must beat the other's as well as chance;
-  both with all their inliers left out, ``Candidate.guided_evidence``: the held-out unique
-  inliers were matched against the whole model, which holds a facade strip whose other
-  copy it lacks at one place only, so they cannot tell that place from its twin),
-  or by negative evidence: the unique points the other place predicts are found improbably
-  less often than at the decided place's rate (log10 P ≤ log10 α / 2H,
-  ``guided.Support.log10_ruled_out``). A place not ruled out makes the photo
-  ``ambiguous``, with every such place a candidate.
+  unique support to a twin, so the decided place must beat the other's as well as chance),
+  in either of two forms, each at half that level (Bonferroni): both places with all their
+  inliers left out (``Candidate.guided_evidence``); or the decided place at its held-out
+  pose but without the unique points the other place explains as its copy
+  (``Candidate.against``, :func:`twin_explained`: moved by the world map between the two
+  poses they stand amid the other's repeated points, so they may be that facade strip the
+  model holds at one copy only), against the stronger of the other's two. Or it is ruled
+  out by negative evidence: the unique points the other place predicts are found
+  improbably less often than at the decided place's rate on the same points
+  (``Candidate.against``; log10 P ≤ log10 α / 2H, ``guided.Support.log10_ruled_out``). A
+  place not ruled out makes the photo ``ambiguous``, with every such place a candidate.
 - A place decides only when it finds its own unique points at a rate its repeated points
   make plausible (``explains_its_unique``): a twin across the street posed on the photo's
   reused facade finds most of that facade's points but only its chance share of the unique
@@ -73,6 +77,7 @@ from cwloc.verify.guided import (
     guided_matches,
     measure_chance,
     predict,
+    repeated_share,
 )
 from cwloc.verify.pose import (
     MIN_INLIER_RATIO,
@@ -118,6 +123,8 @@ class Candidate:
     guided: tuple[Prediction, GuidedMatches] | None = None  # see :func:`guide`
     fitted: np.ndarray | None = None  # (matches,) bool: those the evidence leaves out
     guided_evidence: Evidence | None = None  # the same with all its inliers left out
+    against: dict = field(default_factory=dict)  # other Candidate → this one's evidence
+    # without the unique points the other explains as its copy (:func:`twin_explained`)
     log10_ruled_out: float = 0.0  # log10 P(support this low if the photo showed this place)
     verdict: str = ""  # reported | candidate | ruled out | not beyond chance
 
@@ -334,14 +341,42 @@ def hypotheses(
         cfw = best.cam_from_world
         moved = cfw[:, :3] @ rot.T
         cam_from_world = np.hstack([moved, (cfw[:, 3] - moved @ shift)[:, None]])
-        center = projection_center(cam_from_world)
-        if min(np.linalg.norm(c.center - center) for c in out) <= index.place_radius:
+        if any(same_view(index, c.pose.cam_from_world, cam_from_world, p) for c in out):
             continue
         err = reprojection_errors(cam_from_world, best.intrinsics, photo_xy[f], model_xyz[dst])
         pose = PoseEstimate(cam_from_world, best.intrinsics, err < p.max_error,
                             best.focal_estimated)  # fmt: skip
         out.append(Candidate(pose, f, dst, unique))
     return out
+
+
+def twin_explained(
+    index: LocIndex, h: Candidate, other: Candidate, pred: Prediction, other_pred: Prediction
+) -> np.ndarray:  # fmt: skip
+    """The unique points ``h`` predicts that ``other`` explains as its copy of a reused
+    facade: moved by the twin map between the two poses (to the world point ``other`` sees
+    where ``h`` sees it), they stand amid the points ``other`` predicts, most of them
+    repeated (the neighbourhood of ``guided.repeated_share``). Such a point may be one the
+    model holds at ``h``'s copy of the facade only (its flag missed it): what ``h`` finds
+    there the photo shows at ``other`` too."""
+    points = pred.points[~index.point_repeated[pred.points]]
+    if not len(points) or not len(other_pred.points):
+        return points[:0]
+    a, b = h.pose.cam_from_world, other.pose.cam_from_world
+    moved = (index.model.xyz[points] @ a[:, :3].T + a[:, 3] - b[:, 3]) @ b[:, :3]
+    share = repeated_share(index, other_pred.points,
+                           index.point_repeated[other_pred.points], moved)  # fmt: skip
+    return points[share >= 0.5]
+
+
+def same_view(index: LocIndex, a: np.ndarray, b: np.ndarray, p: LocalizeParams) -> bool:
+    """Whether two poses see the same model points: camera centres within the place radius
+    and optical axes within ``verify_angle`` (the model cameras ``guided.predict`` draws its
+    points from). A pose at the place turned another way (across the street) is another
+    hypothesis."""
+    gap = np.linalg.norm(projection_center(a) - projection_center(b))
+    return bool(gap <= index.place_radius
+                and a[2, :3] @ b[2, :3] >= math.cos(math.radians(p.verify_angle)))  # fmt: skip
 
 
 def held_out(
@@ -458,7 +493,26 @@ def verify_place(
         h.evidence = evidence(index, preds[i], matches[i], h.point[h.fitted], claimed, cell)
         h.guided_evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed,
                                      cell)  # fmt: skip
-    level = math.log10(p.verify_alpha / (2 * len(hyps)))  # log10 α / 2H
+        for j, other in enumerate(hyps):
+            if j == i:
+                continue
+            explained = twin_explained(index, h, other, preds[i], preds[j])
+            left = np.union1d(h.point[h.fitted], explained)
+            h.against[other] = (evidence(index, preds[i], matches[i], left, claimed, cell)
+                                if len(explained) else h.evidence)  # fmt: skip
+    verdict = decide(hyps, math.log10(p.verify_alpha / (2 * len(hyps))))  # log10 α / 2H
+    for h in verdict.candidates:
+        i = hyps.index(h)
+        refine_on_guided(h, preds[i].points[matches[i].found],
+                         matches[i].feature[matches[i].found], photo_xy, index, p)  # fmt: skip
+    if verdict.status == "ambiguous":  # the pose fitted to the most inliers first: the one
+        verdict.candidates.sort(key=lambda h: -h.num_inliers)  # the sanity check sees
+    return verdict
+
+
+def decide(hyps: list[Candidate], level: float) -> Verdict:
+    """The decision between the verified hypotheses at ``level`` (log10 α / 2H; module
+    docstring), on their evidence alone: sets each one's verdict and ``log10_ruled_out``."""
     ps = {id(h): (h.evidence.unique.log10_p, h.evidence.repeated.log10_p) for h in hyps}
     supported = [h for h in hyps if min(ps[id(h)]) <= level]
     if not supported:
@@ -473,21 +527,23 @@ def verify_place(
     decided = [h for h in supported if ps[id(h)][0] <= level and explains_its_unique(h)]
     kind = 0 if decided else 1  # unique, else repeated structure
     top = min(decided or supported, key=lambda h: ps[id(h)][kind])
-    ev = top.evidence
-    # the rate the other places' unique points are held to: the decided place's, else the
-    # share of the best place's repeated rate a true place's unique points reach at least
-    rate = ev.unique.rate if decided else UNIQUE_RATE_SHARE * ev.repeated.rate
     kept, rejected = [top], []
     for h in hyps:
         if h is top:
             continue
+        # the rate h's unique points are held to: the decided place's, on its unique points
+        # h does not explain as its copy; else the share of the best place's repeated rate
+        # a true place's unique points reach at least
+        ev = top.against[h]
+        rate = ev.unique.rate if decided else UNIQUE_RATE_SHARE * top.evidence.repeated.rate
         h.log10_ruled_out = h.evidence.unique.log10_ruled_out(rate)
+        # the decided place's unique support beyond h's own, in two forms (module docstring)
+        beyond = min(top.guided_evidence.unique.log10_p - h.guided_evidence.unique.log10_p,
+                     ev.unique.log10_p - min(h.evidence.unique.log10_p,
+                                             h.guided_evidence.unique.log10_p))  # fmt: skip
         if min(ps[id(h)]) > level:
             h.verdict = "not beyond chance"
-        elif (
-            decided
-            and (top.guided_evidence.unique.log10_p - h.guided_evidence.unique.log10_p) <= level
-        ):
+        elif decided and beyond <= level - math.log10(2):  # each form at half the level
             h.verdict = "ruled out"  # the decided place's unique support, beyond h's own
         elif h.log10_ruled_out <= level:
             h.verdict = "ruled out"  # it predicts unique structure the photo does not show
@@ -497,10 +553,4 @@ def verify_place(
     ambiguous = not decided or len(kept) > 1
     top.verdict = "candidate" if ambiguous else "reported"
     margin = level - ps[id(top)][kind]
-    for h in kept:
-        i = hyps.index(h)
-        refine_on_guided(h, preds[i].points[matches[i].found],
-                         matches[i].feature[matches[i].found], photo_xy, index, p)  # fmt: skip
-    if ambiguous:  # the pose fitted to the most inliers first: the one the sanity check sees
-        kept.sort(key=lambda h: -h.num_inliers)
     return Verdict("ambiguous" if ambiguous else "localized", kept, margin, rejected, "", level)
