@@ -124,7 +124,8 @@ class Candidate:
     fitted: np.ndarray | None = None  # (matches,) bool: those the evidence leaves out
     guided_evidence: Evidence | None = None  # the same with all its inliers left out
     against: dict = field(default_factory=dict)  # other Candidate → this one's evidence
-    # without the unique points the other explains as its copy (:func:`twin_explained`)
+    # without the unique points the other explains as its copy (:func:`twin_explained`);
+    # set when its unique support is beyond the level (a place that may decide)
     log10_ruled_out: float = 0.0  # log10 P(support this low if the photo showed this place)
     verdict: str = ""  # reported | candidate | ruled out | not beyond chance
 
@@ -486,13 +487,20 @@ def verify_place(
         region = repeated_region(h.feature[h.inliers], found, photo_xy, p)
         pred.claimed = np.union1d(pred.claimed, region)
         preds.append(pred)
+    claims = []  # per hypothesis: the features the others claim, its trials' cell
     for i, h in enumerate(hyps):
         others = [preds[j].claimed for j in range(len(hyps)) if j != i]
         claimed = np.unique(np.concatenate(others)) if others else np.zeros(0, np.int64)
         cell = trial_cell(index, h, p)
+        claims.append((claimed, cell))
         h.evidence = evidence(index, preds[i], matches[i], h.point[h.fitted], claimed, cell)
         h.guided_evidence = evidence(index, preds[i], matches[i], h.point[h.inliers], claimed,
                                      cell)  # fmt: skip
+    level = math.log10(p.verify_alpha / (2 * len(hyps)))  # log10 α / 2H
+    for i, h in enumerate(hyps):  # a place that may decide: its support against each other
+        if h.evidence.unique.log10_p > level:
+            continue
+        claimed, cell = claims[i]
         for j, other in enumerate(hyps):
             if j == i:
                 continue
@@ -500,7 +508,7 @@ def verify_place(
             left = np.union1d(h.point[h.fitted], explained)
             h.against[other] = (evidence(index, preds[i], matches[i], left, claimed, cell)
                                 if len(explained) else h.evidence)  # fmt: skip
-    verdict = decide(hyps, math.log10(p.verify_alpha / (2 * len(hyps))))  # log10 α / 2H
+    verdict = decide(hyps, level)
     for h in verdict.candidates:
         i = hyps.index(h)
         refine_on_guided(h, preds[i].points[matches[i].found],
@@ -534,7 +542,7 @@ def decide(hyps: list[Candidate], level: float) -> Verdict:
         # the rate h's unique points are held to: the decided place's, on its unique points
         # h does not explain as its copy; else the share of the best place's repeated rate
         # a true place's unique points reach at least
-        ev = top.against[h]
+        ev = top.against.get(h, top.evidence)  # set for every place that may decide
         rate = ev.unique.rate if decided else UNIQUE_RATE_SHARE * top.evidence.repeated.rate
         h.log10_ruled_out = h.evidence.unique.log10_ruled_out(rate)
         # the decided place's unique support beyond h's own, in two forms (module docstring)
