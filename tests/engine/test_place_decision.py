@@ -1,15 +1,13 @@
 """The place check's decision between twins (``verify/places.py``): which unique points the
-other place explains as its copy of a reused facade (``twin_explained``), when two poses
-see the same view (``same_view``), and ``decide`` on evidence where the decided place's
-unique support is, or is not, such a copy."""
+other place explains as its copy of a reused facade (``twin_explained``), and ``decide`` on
+evidence where the decided place's unique support is, or is not, such a copy."""
 
 from types import SimpleNamespace
 
 import numpy as np
 
-from cwloc.params import LocalizeParams
 from cwloc.verify.guided import Evidence, Prediction, Support, log10_binom_sf
-from cwloc.verify.places import decide, same_view, twin_explained
+from cwloc.verify.places import decide, twin_explained
 
 SHIFT = np.array([50.0, 0.0, 0.0])  # place B: place A's facade moved 50 m down the street
 
@@ -58,15 +56,6 @@ def test_the_twin_explains_the_strip_of_its_facade_but_not_the_neighbour():
     # B predicting nothing there (its model empty around the strip's copy): nothing explained
     empty = twin_explained(index, at_a, at_b, _prediction(seen_a), _prediction(seen_b[:0]))
     assert len(empty) == 0
-
-
-def test_a_pose_turned_across_the_street_is_another_view():
-    index, _ = _street()
-    p = LocalizeParams()
-    here = _pose(np.array([2.0, -10, 2]))
-    assert same_view(index, here, _pose(np.array([3.0, -10, 2])), p)
-    assert not same_view(index, here, _pose(np.array([3.0, -10, 2]), turned=True), p)
-    assert not same_view(index, here, _pose(np.array([2.0, -10, 2]) + SHIFT), p)
 
 
 def _support(found: int, predicted: int, chance: float = 0.02) -> Support:

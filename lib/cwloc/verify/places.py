@@ -2,8 +2,7 @@
 
 *Hypotheses* are every place the photo may show: the method's best pose; the best pose on
 the matches it leaves out; and one pose per place where the look-alikes of its matches on
-repeated structure stand, its inliers and its guided matches (:func:`look_alike_places`),
-each kept unless an earlier one sees the same view (:func:`same_view`).
+repeated structure stand, its inliers and its guided matches (:func:`look_alike_places`).
 Each is verified by guided matching
 (``guided.py``): support on unique and on repeated structure, against what chance gives.
 
@@ -342,7 +341,8 @@ def hypotheses(
         cfw = best.cam_from_world
         moved = cfw[:, :3] @ rot.T
         cam_from_world = np.hstack([moved, (cfw[:, 3] - moved @ shift)[:, None]])
-        if any(same_view(index, c.pose.cam_from_world, cam_from_world, p) for c in out):
+        center = projection_center(cam_from_world)
+        if min(np.linalg.norm(c.center - center) for c in out) <= index.place_radius:
             continue
         err = reprojection_errors(cam_from_world, best.intrinsics, photo_xy[f], model_xyz[dst])
         pose = PoseEstimate(cam_from_world, best.intrinsics, err < p.max_error,
@@ -368,16 +368,6 @@ def twin_explained(
     share = repeated_share(index, other_pred.points,
                            index.point_repeated[other_pred.points], moved)  # fmt: skip
     return points[share >= 0.5]
-
-
-def same_view(index: LocIndex, a: np.ndarray, b: np.ndarray, p: LocalizeParams) -> bool:
-    """Whether two poses see the same model points: camera centres within the place radius
-    and optical axes within ``verify_angle`` (the model cameras ``guided.predict`` draws its
-    points from). A pose at the place turned another way (across the street) is another
-    hypothesis."""
-    gap = np.linalg.norm(projection_center(a) - projection_center(b))
-    return bool(gap <= index.place_radius
-                and a[2, :3] @ b[2, :3] >= math.cos(math.radians(p.verify_angle)))  # fmt: skip
 
 
 def held_out(
