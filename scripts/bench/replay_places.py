@@ -48,7 +48,6 @@ class Hypothesis:
     guided_evidence: Evidence
     num_inliers: int
     right: bool  # its pose within the benchmark's tolerance of the photo's true pose
-    place: int  # the place of the photo's design it stands at (-1: none)
     against: dict = field(default_factory=dict)  # other Hypothesis → evidence (Candidate's)
     log10_ruled_out: float = 0.0
     verdict: str = ""
@@ -60,8 +59,6 @@ class Photo:
     method: str
     name: str
     kind: str  # context | no_context | negative
-    places: int  # places of the photo's design (1 for a unique view)
-    true_place: int
     level: float
     hypotheses: list[Hypothesis] = field(default_factory=list)
     status: str = ""  # the engine's verdict, before the sanity checks
@@ -86,9 +83,7 @@ def record(seed: int, methods: list[str]) -> list[Photo]:
             for ph in scene.photos + scene.negatives:
                 seen.pop("verdict", None)
                 res = loc.localize(scene.path(ph), LocalizeParams(method=method), intr[ph.name])
-                truth = [_mat(t) for t in ph.places] or [_mat(ph.pose)]
-                rec = Photo(seed, method, ph.name, ph.kind, len(truth),
-                            ph.true_place if ph.places else 0, 0.0)  # fmt: skip
+                rec = Photo(seed, method, ph.name, ph.kind, 0.0)
                 v = seen.get("verdict")
                 if v is None:  # no place check: too few inliers
                     rec.status = "no check"
@@ -98,12 +93,9 @@ def record(seed: int, methods: list[str]) -> list[Photo]:
                 rec.sanity = v.status != "not_localized" and res.status == "not_localized"
                 hyps = v.candidates + v.rejected
                 for h in hyps:
-                    cfw = h.pose.cam_from_world
-                    at = [j for j, t in enumerate(truth) if _right(cfw, t)]
-                    right = ph.kind != "negative" and _right(cfw, _mat(ph.pose))
+                    right = ph.kind != "negative" and _right(h.pose.cam_from_world, _mat(ph.pose))
                     rec.hypotheses.append(Hypothesis(h.evidence, h.guided_evidence,
-                                                     h.num_inliers, right,
-                                                     at[0] if at else -1))  # fmt: skip
+                                                     h.num_inliers, right))  # fmt: skip
                 mine = dict(zip(hyps, rec.hypotheses, strict=True))
                 for h, r in mine.items():
                     r.against = {mine[o]: e for o, e in h.against.items()}
@@ -125,10 +117,9 @@ def outcome(ph: Photo, status: str, kept: list[Hypothesis]) -> str:
             else "WRONG"  # fmt: skip
     if ph.kind == "negative":
         return "negative ambiguous"
-    true = any(h.right for h in kept)
-    if ph.kind == "no_context":
-        return "ambiguous, true a candidate" if true else "ambiguous, true missing"
-    return "ambiguous, true a candidate" if true else "ambiguous, true missing"
+    return (
+        "ambiguous, true a candidate" if any(h.right for h in kept) else "ambiguous, true missing"
+    )
 
 
 def replay(photos: list[Photo], decide=places.decide, check: bool = False) -> dict:
@@ -154,17 +145,18 @@ def summary(table: dict) -> str:
         seeds = sorted(s for m, s in table if m == method)
         if not seeds:
             continue
-        ctx, nc, wrong, neg = [], [], 0, 0
+        ctx, nc, wrong, neg, correct = [], [], 0, 0, 0
         for s in seeds:
             t = table[(method, s)]
             n_ctx = sum(v for (k, _), v in t.items() if k == "context")
             n_nc = sum(v for (k, _), v in t.items() if k == "no_context")
+            correct += t[("context", "correct")]
             ctx.append(t[("context", "correct")] / max(n_ctx, 1))
             nc.append(t[("no_context", "ambiguous, true a candidate")] / max(n_nc, 1))
             wrong += sum(v for (_, o), v in t.items() if o == "WRONG")
             neg += t[("negative", "NEGATIVE LOCALIZED")]
         lines.append(f"{method:7s} context correct {' '.join(f'{100 * c:3.0f}' for c in ctx)}"
-                     f" (sum {sum(table[(method, s)][('context', 'correct')] for s in seeds)})"
+                     f" (sum {correct})"
                      f" | no context {' '.join(f'{100 * c:3.0f}' for c in nc)}"
                      f" | wrong {wrong} | negatives {neg}")  # fmt: skip
     return "\n".join(lines)

@@ -12,11 +12,9 @@ from cwloc.verify.places import decide, twin_explained
 SHIFT = np.array([50.0, 0.0, 0.0])  # place B: place A's facade moved 50 m down the street
 
 
-def _pose(center: np.ndarray, turned: bool = False) -> np.ndarray:
-    """cam_from_world of a camera at ``center`` looking along +y (−y when ``turned``)."""
+def _pose(center: np.ndarray) -> np.ndarray:
+    """cam_from_world of a camera at ``center`` looking along +y."""
     rot = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # camera z = world +y
-    if turned:
-        rot = np.diag([-1.0, 1, -1]) @ rot
     return np.hstack([rot, (-rot @ center)[:, None]])
 
 
@@ -83,8 +81,7 @@ def test_support_the_twin_explains_as_its_copy_does_not_rule_it_out():
     for explained, status in ((False, "localized"), (True, "ambiguous")):
         top = _Hypothesis(_support(20, 40), facade, _support(4, 20))
         twin = _Hypothesis(_support(0, 2), facade, _support(0, 2))
-        top.against[twin] = _support(1, 8) if explained else top.evidence.unique
-        top.against[twin] = Evidence(top.against[twin], facade)
+        top.against[twin] = Evidence(_support(1, 8), facade) if explained else top.evidence
         twin.against[top] = twin.evidence
         verdict = decide([top, twin], level)
         assert verdict.status == status
